@@ -1,0 +1,32 @@
+"""pdvla-generate: exact parallel (Jacobi) decoding of action chunks for Hugging Face VLAs."""
+
+from importlib import resources
+
+from .api import DECODINGS, JacobiGenerationMixin, disable, enable, is_enabled
+from .cache import CacheRollbackError
+from .guesses import make_initial_guess
+from .jacobi import accepted_length, jacobi_generate
+from .stats import JacobiDecoderOnlyOutput, JacobiStats
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DECODINGS",
+    "CacheRollbackError",
+    "JacobiDecoderOnlyOutput",
+    "JacobiGenerationMixin",
+    "JacobiStats",
+    "__version__",
+    "accepted_length",
+    "custom_generate_path",
+    "disable",
+    "enable",
+    "is_enabled",
+    "jacobi_generate",
+    "make_initial_guess",
+]
+
+
+def custom_generate_path() -> str:
+    """Folder holding ``custom_generate/generate.py``: pass it as ``generate(custom_generate=...)`` or copy it."""
+    return str(resources.files(__package__))

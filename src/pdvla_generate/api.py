@@ -1,0 +1,102 @@
+"""``model.generate(..., decoding="jacobi")`` on an unmodified transformers model.
+
+``enable`` routes the ``decoding`` keyword: "autoregressive" (the default) calls the stock
+generate untouched, "jacobi" calls it with ``custom_generate=jacobi_generate`` so that all of
+generate's preparation (generation config, cache, multimodal encoding, logits processors,
+stopping criteria) stays transformers' own.
+"""
+
+from __future__ import annotations
+
+import types
+from typing import Any
+
+from transformers import GenerationMixin
+from transformers.generation.stopping_criteria import StoppingCriteriaList, StopStringCriteria
+
+from .jacobi import jacobi_generate
+
+__all__ = ["DECODINGS", "JacobiGenerationMixin", "enable", "disable", "generate", "is_enabled"]
+
+DECODINGS = ("autoregressive", "jacobi")
+JACOBI_KWARGS = ("horizon", "init", "init_token_ids", "seed", "generator")
+_ORIGINAL = "_pdvla_original_generate"
+
+
+def generate(
+    model: Any, *args: Any, decoding: str = "autoregressive", stock_generate: Any = None, **kwargs: Any
+) -> Any:
+    """Dispatch one generate call on ``decoding``; ``stock_generate`` is the generate to call (bound or not)."""
+    stock = stock_generate if stock_generate is not None else types.MethodType(GenerationMixin.generate, model)
+    if decoding == "autoregressive":
+        misplaced = [k for k in JACOBI_KWARGS if k in kwargs]
+        if misplaced:
+            raise ValueError(f"{misplaced} only apply to decoding='jacobi'; drop them or pass decoding='jacobi'")
+        return stock(*args, **kwargs)
+    if decoding != "jacobi":
+        raise ValueError(f"unknown decoding {decoding!r}: use one of {DECODINGS}")
+    for name in ("assistant_model", "prompt_lookup_num_tokens"):
+        if kwargs.get(name) is not None:
+            raise ValueError(
+                f"{name} selects assisted / prompt-lookup decoding, which cannot be combined with "
+                "decoding='jacobi'; drop it or use decoding='autoregressive'."
+            )
+    if kwargs.get("custom_generate") is not None:
+        raise ValueError("decoding='jacobi' sets custom_generate itself; do not pass both")
+    return stock(*args, custom_generate=jacobi_generate, **_stop_strings_as_criteria(model, kwargs))
+
+
+def _stop_strings_as_criteria(model: Any, kwargs: dict) -> dict:
+    """Build the stop-string criterion here: generate drops ``tokenizer`` on the custom_generate route."""
+    tokenizer = kwargs.pop("tokenizer", None)
+    config = kwargs.get("generation_config") or getattr(model, "generation_config", None)
+    stop_strings = kwargs.pop("stop_strings", None) or getattr(config, "stop_strings", None)
+    if not stop_strings:
+        return kwargs
+    if tokenizer is None:
+        raise ValueError("stop_strings need the model's tokenizer: pass tokenizer=... to generate")
+    criteria = StoppingCriteriaList(kwargs.pop("stopping_criteria", None) or [])
+    criteria.append(StopStringCriteria(tokenizer=tokenizer, stop_strings=stop_strings))
+    if config is not None and getattr(config, "stop_strings", None):
+        kwargs["stop_strings"] = None
+    return {**kwargs, "stopping_criteria": criteria}
+
+
+def enable(model: Any) -> Any:
+    """Give ``model.generate`` a ``decoding`` keyword and return the same model."""
+    if not hasattr(model, "generate"):
+        raise TypeError(f"{type(model).__name__} has no generate(); enable() expects a transformers generative model")
+    if is_enabled(model):
+        return model
+    original = model.generate
+
+    def routed(*args: Any, decoding: str = "autoregressive", **kwargs: Any) -> Any:
+        return generate(model, *args, decoding=decoding, stock_generate=original, **kwargs)
+
+    routed.__doc__ = f"{original.__doc__ or ''}\n\ndecoding: 'autoregressive' (stock) or 'jacobi' (pdvla_generate)."
+    setattr(model, _ORIGINAL, original)
+    model.generate = routed
+    return model
+
+
+def disable(model: Any) -> Any:
+    """Undo :func:`enable` and return the same model."""
+    if is_enabled(model):
+        original = getattr(model, _ORIGINAL)
+        delattr(model, _ORIGINAL)
+        if getattr(original, "__self__", None) is model and "generate" in vars(model):
+            del model.generate
+        else:
+            model.generate = original
+    return model
+
+
+def is_enabled(model: Any) -> bool:
+    return hasattr(model, _ORIGINAL)
+
+
+class JacobiGenerationMixin:
+    """Put before the transformers class in your own model: ``class MyVLA(JacobiGenerationMixin, LlamaForCausalLM)``."""
+
+    def generate(self, *args: Any, decoding: str = "autoregressive", **kwargs: Any) -> Any:
+        return generate(self, *args, decoding=decoding, stock_generate=super().generate, **kwargs)

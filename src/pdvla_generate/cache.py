@@ -1,0 +1,108 @@
+"""KV-cache roll-back across transformers releases and cache types.
+
+A Jacobi pass writes the whole window into the cache; only the converged prefix may stay. Every
+cache type forgets the rest differently, and transformers changed the ``crop`` signature
+(4.x: a length or a negative count; 5.27: only a negative count). Everything that touches a
+cache's length lives here, so the decoding loop only says "keep ``n`` positions".
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+__all__ = ["CacheRollbackError", "cache_length", "prepare_for_rollback", "rollback"]
+
+
+class CacheRollbackError(ValueError):
+    """The cache cannot forget the unconverged part of a Jacobi window."""
+
+
+def _layers(cache: Any) -> list[Any]:
+    return list(getattr(cache, "layers", []) or [])
+
+
+def _is_sliding(layer: Any) -> bool:
+    return getattr(layer, "sliding_window", None) is not None or "Sliding" in type(layer).__name__
+
+
+def prepare_for_rollback(cache: Any, max_length: int) -> bool:
+    """Make ``cache`` croppable if the release allows it and say whether roll-back will work.
+
+    ``max_length`` is the longest the cache will get (prompt plus every generated token plus a
+    full window). Sliding-window layers that cannot record the past lose states they would need
+    once they are full, so they only roll back while ``max_length`` stays below the window.
+    """
+    if cache is None:
+        return False
+    if isinstance(cache, tuple):
+        return True
+    if hasattr(cache, "activate_past_recording"):
+        cache.activate_past_recording()
+        return bool(getattr(cache, "is_croppable", True))
+    if not hasattr(cache, "crop") and "Static" not in type(cache).__name__:
+        return False
+    for layer in _layers(cache):
+        window = getattr(layer, "sliding_window", None)
+        if _is_sliding(layer) and window is not None and max_length >= int(window):
+            return False
+    return True
+
+
+def cache_length(cache: Any) -> int:
+    """Number of positions the cache holds."""
+    if isinstance(cache, tuple):
+        return int(cache[0][0].shape[-2]) if cache else 0
+    return int(cache.get_seq_length())
+
+
+def rollback(cache: Any, current: int, keep: int) -> Any:
+    """Forget positions ``keep .. current-1`` of ``cache`` and return the cache (new object for tuples).
+
+    ``current`` is the length the decoder tracks. Layers with ``crop`` crop; static layers without
+    it (4.57, 5.5) get their stale slots zeroed, since they count their length as non-zero slots.
+    """
+    drop = current - keep
+    if drop < 0:
+        raise CacheRollbackError(f"cannot roll a cache of length {current} forward to {keep}")
+    if drop == 0:
+        return cache
+    if isinstance(cache, tuple):
+        return tuple(tuple(t[..., :keep, :] for t in layer) for layer in cache)
+    layers = _layers(cache)
+    if not layers and hasattr(cache, "crop"):
+        layers = [cache]
+    if not layers:
+        if "Static" in type(cache).__name__:
+            return cache
+        raise CacheRollbackError(f"{type(cache).__name__} has no way to roll back; use a DynamicCache")
+    for layer in layers:
+        _rollback_layer(layer, current, keep)
+    return cache
+
+
+def _rollback_layer(layer: Any, current: int, keep: int) -> None:
+    drop = current - keep
+    if hasattr(layer, "crop"):
+        try:
+            layer.crop(-drop)  # 4.x: a negative length drops tokens; 5.27: only negative counts
+        except ValueError as err:
+            raise CacheRollbackError(
+                f"{type(layer).__name__} refused to roll back {drop} positions ({err}). Use a "
+                "DynamicCache, or horizon=1 (no roll-back needed), or a transformers release whose "
+                "caches support activate_past_recording()."
+            ) from err
+        return
+    keys, values = getattr(layer, "keys", None), getattr(layer, "values", None)
+    if isinstance(keys, torch.Tensor) and isinstance(values, torch.Tensor):
+        # static layers without crop (4.57, 5.5): clear the stale slots and move the write offset back
+        keys[..., keep:current, :] = 0
+        values[..., keep:current, :] = 0
+        length = getattr(layer, "cumulative_length", None)  # 5.5 writes at this offset
+        if isinstance(length, torch.Tensor):
+            length.sub_(drop)
+        elif isinstance(length, int):
+            layer.cumulative_length = length - drop
+        return
+    raise CacheRollbackError(f"{type(layer).__name__} has no way to roll back; use a DynamicCache")

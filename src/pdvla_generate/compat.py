@@ -1,0 +1,114 @@
+"""Model plumbing that differs between transformers releases.
+
+The decoding loop asks for three things: run the prefill as ``generate`` would, build the inputs
+of a k-token window on a warm cache, and advance the per-sequence keyword arguments (attention
+mask, position ids, token type ids) by n committed tokens. 4.x slices inputs by
+``cache_position`` and calls the cache ``past_key_values``; 5.x slices by
+``next_sequence_length`` and, from 5.27 on, calls it ``cache``. This module hides that.
+"""
+
+from __future__ import annotations
+
+import inspect
+from functools import cache
+from typing import Any
+
+import torch
+from transformers import GenerationMixin
+
+__all__ = ["CACHE_KEYS", "cache_key", "extend_kwargs", "prefill", "window_inputs", "output_cache"]
+
+CACHE_KEYS = ("cache", "past_key_values")
+
+
+@cache
+def _generation_takes(name: str) -> bool:
+    return name in inspect.signature(GenerationMixin.prepare_inputs_for_generation).parameters
+
+
+def cache_key(model_kwargs: dict) -> str:
+    """The keyword this release's generate uses for the cache."""
+    for key in CACHE_KEYS:
+        if key in model_kwargs:
+            return key
+    return "cache" if _generation_takes("cache") else "past_key_values"
+
+
+def output_cache(outputs: Any) -> Any:
+    for key in CACHE_KEYS:
+        value = outputs.get(key) if hasattr(outputs, "get") else getattr(outputs, key, None)
+        if value is not None:
+            return value
+    return None
+
+
+def extend_kwargs(model_kwargs: dict, n: int) -> dict:
+    """Per-token inputs extended by ``n`` positions, as ``n`` one-token generate steps would do.
+
+    Attention mask: ones; token type ids: the last value repeated (PaliGemma's generated tokens);
+    multimodal token types: zeros (text); position ids: counting on from the last one.
+    """
+    if n == 0:
+        return model_kwargs
+    out = dict(model_kwargs)
+    if (mask := out.get("attention_mask")) is not None and mask.dim() == 2:
+        out["attention_mask"] = torch.cat([mask, mask.new_ones(mask.shape[0], n)], dim=-1)
+    if (types := out.get("token_type_ids")) is not None:
+        out["token_type_ids"] = torch.cat([types, types[:, -1:].expand(-1, n)], dim=-1)
+    if (mm := out.get("mm_token_type_ids")) is not None:
+        out["mm_token_type_ids"] = torch.cat([mm, mm.new_zeros(mm.shape[0], n)], dim=-1)
+    if (pos := out.get("position_ids")) is not None:
+        step = torch.arange(1, n + 1, dtype=pos.dtype, device=pos.device).view(*([1] * (pos.dim() - 1)), n)
+        out["position_ids"] = torch.cat([pos, pos[..., -1:] + step], dim=-1)
+    return out
+
+
+def prefill(model: Any, input_ids: torch.LongTensor, generation_config: Any, model_kwargs: dict) -> tuple[Any, dict]:
+    """Run the prompt through the model exactly as the release's own greedy loop does."""
+    if hasattr(model, "_prefill"):
+        return model._prefill(input_ids, generation_config, model_kwargs), model_kwargs
+    model_kwargs = model._get_initial_cache_position(input_ids.shape[1], input_ids.device, model_kwargs)
+    model_inputs = model.prepare_inputs_for_generation(input_ids, **model_kwargs)
+    return model(**model_inputs, return_dict=True), model_kwargs
+
+
+def window_inputs(model: Any, sequence: torch.LongTensor, k: int, past: int, model_kwargs: dict) -> dict:
+    """Inputs for the last ``k`` tokens of ``sequence`` on a cache that holds ``past`` positions.
+
+    ``model_kwargs`` describe the committed ``past`` positions; they are extended here, not in place.
+    """
+    kwargs = extend_kwargs(model_kwargs, k)
+    kwargs.pop("inputs_embeds", None)
+    extra: dict[str, Any] = {}
+    if "cache_position" in kwargs:
+        kwargs["cache_position"] = torch.arange(past, past + k, device=sequence.device)
+    if _generation_takes("next_sequence_length"):
+        extra = {"next_sequence_length": k, "is_first_iteration": False}
+    model_inputs = model.prepare_inputs_for_generation(sequence, **extra, **kwargs)
+    if k > 1 and not extra and getattr(model.config, "model_type", None) in PREFIX_LM_4X:
+        model_inputs["attention_mask"] = causal_window_mask(kwargs.get("attention_mask"), past, k, model)
+    if "logits_to_keep" in model_inputs or _forward_takes(type(model), "logits_to_keep"):
+        model_inputs["logits_to_keep"] = k
+    return model_inputs
+
+
+# 4.x prefix-LM classes make the first ``k`` key columns of any multi-token forward visible to
+# every query (meant for the prompt); a window longer than the prompt would see its own future.
+PREFIX_LM_4X = ("paligemma",)
+
+
+def causal_window_mask(mask2d: torch.Tensor | None, past: int, k: int, model: Any) -> torch.Tensor:
+    """An inverted 4D mask [batch, 1, k, past + k]: window query i sees keys <= past + i that are not padding."""
+    device = model.device
+    dtype = getattr(getattr(model, "model", model), "text_config_dtype", None) or model.dtype  # the class's own
+    keys = torch.arange(past + k, device=device)
+    visible = (keys[None, :] <= (past + torch.arange(k, device=device))[:, None])[None, None]
+    if mask2d is not None:
+        visible = visible & mask2d[:, None, None, : past + k].to(device=device, dtype=torch.bool)
+    fill = max(torch.finfo(dtype).min, torch.finfo(torch.float32).min)  # what 4.x masks use, even in float64
+    return torch.zeros(visible.shape, dtype=dtype, device=device).masked_fill(~visible, fill)
+
+
+@cache
+def _forward_takes(cls: type, name: str) -> bool:
+    return name in inspect.signature(cls.forward).parameters
