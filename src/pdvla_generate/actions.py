@@ -8,17 +8,17 @@ An id produced by the model that is not one of those is never silently turned in
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from .io import atomic_write_text
 
 __all__ = ["ActionNormalizer", "ActionTokenizer"]
 
@@ -330,25 +330,10 @@ class ActionNormalizer:
         """
         target = Path(path)
         text = json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n"
-        _atomic_write_text(target, text)
+        atomic_write_text(target, text)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> ActionNormalizer:
         """Read a normaliser written by ``save``."""
         with open(path, encoding="utf-8") as f:
             return cls.from_dict(json.load(f))
-
-
-def _atomic_write_text(target: Path, text: str) -> None:
-    """Write ``text`` to a sibling temp file, fsync it, then atomically replace ``target``."""
-    fd, tmp_name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp_name, target)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp_name)
-        raise
