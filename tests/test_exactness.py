@@ -21,7 +21,7 @@ HORIZONS = (1, 2, 7, 16, 37, 50)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_equal_to_greedy_for_every_horizon(arch, dtype):
     if arch == "paligemma" and dtype == torch.float64 and transformers.__version__.startswith("4."):
-        pytest.xfail("known gap: PaliGemma in float64 on transformers 4.x diverges after a few tokens (float32 is exact)")
+        pytest.xfail("known gap: PaliGemma float64 on transformers 4.x diverges after some tokens; float32 is exact")
     m = model(arch, dtype)
     for seed in range(2):
         kwargs = inputs(m, seed=seed)

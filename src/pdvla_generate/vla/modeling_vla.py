@@ -1,0 +1,543 @@
+"""A small LLaVA-style VLA and the policy adapter that decodes its action chunks with PD-VLA.
+
+``build_small_vla`` assembles a ``LlavaForConditionalGeneration`` (tiny CLIP vision tower, tiny
+Llama) from transformers classes, so everything PD-VLA needs -- KV cache, multimodal prefill,
+``generate`` -- is stock transformers. ``VLAPolicy`` turns observations into a prompt ending in the
+begin-of-action token, generates ``m * D`` action tokens plus the end-of-action token with
+``decoding="jacobi"`` (exactly the greedy result) or ``"autoregressive"``, parses the chunk
+strictly and unnormalises it. A malformed chunk is never returned as actions: it raises, or, if
+asked, is decoded again under the action grammar (see ``predict_action_chunks``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import transformers
+from numpy.typing import ArrayLike, NDArray
+from transformers import GenerationConfig, LlavaForConditionalGeneration, PreTrainedTokenizerFast
+from transformers.generation.logits_process import LogitsProcessor, LogitsProcessorList
+
+from ..actions import ActionNormalizer, ActionTokenizer
+from ..api import DECODINGS, enable
+from ..chunking import ChunkFormat, check_format, parse_chunks
+from .configuration_vla import VLAConfig
+from .processor_vla import Images, VLAProcessor
+from .tokenizer_vla import VLATokenIds, build_vla_tokenizer, check_action_vocab, token_ids
+
+__all__ = [
+    "ActionGrammar",
+    "VLAPolicy",
+    "atomic_directory",
+    "build_small_vla",
+    "replace_directory",
+    "vla_generation_config",
+    "warm_start_ids",
+]
+
+CONFIG_NAME = "vla_config.json"
+NORMALIZER_NAME = "action_normalizer.json"
+STATE_NORMALIZER_NAME = "state_normalizer.json"
+MALFORMED_POLICIES = ("raise", "constrained")
+_DEFAULT_IDS = VLATokenIds(*range(7))  # the layout build_vla_tokenizer always produces
+
+
+# --------------------------------------------------------------------------------------------------
+# model
+# --------------------------------------------------------------------------------------------------
+
+
+def vla_generation_config(config: VLAConfig, ids: VLATokenIds) -> GenerationConfig:
+    """Greedy, ``m * D + 1`` new tokens, stop at end-of-action (or a stray ``<eos>``)."""
+    return GenerationConfig(
+        do_sample=False,
+        max_new_tokens=config.n_action_tokens + 1,
+        pad_token_id=ids.pad,
+        bos_token_id=ids.bos,
+        eos_token_id=[ids.end_action, ids.eos],
+    )
+
+
+def build_small_vla(config: VLAConfig, ids: VLATokenIds | None = None) -> LlavaForConditionalGeneration:
+    """A randomly initialised LLaVA (CLIP vision tower + Llama) sized by ``config``, in eval mode.
+
+    Initialisation is seeded by ``config.seed`` without touching the global RNG. ``ids`` are the
+    tokenizer's special ids (default: the fixed layout of ``build_vla_tokenizer``).
+    """
+    if config.vocab_size is None:
+        raise ValueError("config.vocab_size is unset: build the tokenizer first (VLAPolicy.create does both)")
+    ids = ids or _DEFAULT_IDS
+    vision = transformers.CLIPVisionConfig(
+        hidden_size=config.vision_hidden_size,
+        intermediate_size=config.vision_intermediate_size,
+        num_hidden_layers=config.vision_layers,
+        num_attention_heads=config.vision_heads,
+        image_size=config.image_size,
+        patch_size=config.patch_size,
+        projection_dim=config.vision_hidden_size,
+    )
+    token_kwargs = {"pad_token_id": ids.pad, "bos_token_id": ids.bos, "eos_token_id": ids.end_action}
+    text = transformers.LlamaConfig(
+        vocab_size=config.vocab_size,
+        hidden_size=config.text_hidden_size,
+        intermediate_size=config.text_intermediate_size,
+        num_hidden_layers=config.text_layers,
+        num_attention_heads=config.text_heads,
+        num_key_value_heads=config.text_kv_heads,
+        max_position_embeddings=config.max_position_embeddings,
+        initializer_range=config.initializer_range,
+        tie_word_embeddings=False,
+        **token_kwargs,
+    )
+    llava = transformers.LlavaConfig(
+        vision_config=vision,
+        text_config=text,
+        image_token_index=ids.image,
+        image_seq_length=config.image_tokens_per_image,
+        vision_feature_layer=-1,
+        vision_feature_select_strategy="default",
+        tie_word_embeddings=False,
+    )
+    for name, value in token_kwargs.items():  # 4.57 reads these from the top level, 5.x from text_config
+        if not isinstance(getattr(type(llava), name, None), property):
+            setattr(llava, name, value)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(config.seed)
+        model = LlavaForConditionalGeneration(llava)
+    model.generation_config = vla_generation_config(config, ids)
+    return model.eval()
+
+
+class ActionGrammar(LogitsProcessor):
+    """Only action ids at the ``m * D`` positions after the prompt, then only the end-of-action id.
+
+    Greedy decoding under this mask always yields a well-formed chunk; it is the documented fallback
+    for a model that emits a malformed one. It depends on the position only, so Jacobi decoding
+    applies it per window position and stays exact.
+    """
+
+    def __init__(self, prompt_length: int, fmt: ChunkFormat, tokenizer: ActionTokenizer) -> None:
+        self.prompt_length = int(prompt_length)
+        self.fmt = fmt
+        self.first_action_id = tokenizer.first_action_id
+        self.vocab_size = tokenizer.vocab_size
+
+    def __call__(self, input_ids: torch.LongTensor, scores: torch.FloatTensor) -> torch.FloatTensor:
+        position = input_ids.shape[1] - self.prompt_length
+        allowed = torch.zeros(scores.shape[-1], dtype=torch.bool, device=scores.device)
+        if position < self.fmt.n_action_tokens:
+            allowed[self.first_action_id : self.vocab_size] = True
+        else:
+            allowed[self.fmt.end_token_id] = True
+        return scores.masked_fill(~allowed, float("-inf"))
+
+
+# --------------------------------------------------------------------------------------------------
+# saving
+# --------------------------------------------------------------------------------------------------
+
+
+def replace_directory(source: Path, target: Path) -> None:
+    """Rename ``source`` to ``target``; an existing ``target`` is renamed aside first, deleted last.
+
+    Readers therefore see either the old or the new complete folder at ``target``, never a partial one.
+    """
+    old = None
+    if target.exists():
+        old = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
+        os.replace(target, old)
+    os.replace(source, target)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def atomic_directory(target: str | os.PathLike[str]) -> Iterator[Path]:
+    """Yield a temp folder beside ``target``; on success it replaces ``target``, on error it is removed."""
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.tmp-{uuid.uuid4().hex[:8]}")
+    tmp.mkdir()
+    try:
+        yield tmp
+        replace_directory(tmp, target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+# --------------------------------------------------------------------------------------------------
+# policy
+# --------------------------------------------------------------------------------------------------
+
+
+def warm_start_ids(action_ids: ArrayLike, chunk_size: int, end_token_id: int) -> NDArray[np.int64]:
+    """Jacobi guesses ``[B, m * D + 1]`` from the action tokens ``[B, k, D]`` of a previous chunk's tail.
+
+    Missing steps repeat the last given action ("keep doing the last thing"), steps beyond ``m`` are
+    dropped, and the end token closes the guess.
+    """
+    ids = np.asarray(action_ids, dtype=np.int64)
+    if ids.ndim != 3 or ids.shape[1] == 0:
+        raise ValueError(f"warm-start actions must have shape [B, k>=1, D], got {ids.shape}")
+    steps = ids[:, :chunk_size]
+    padded = np.concatenate([steps, np.repeat(steps[:, -1:], chunk_size - steps.shape[1], axis=1)], axis=1)
+    end = np.full((ids.shape[0], 1), end_token_id, dtype=np.int64)
+    return np.concatenate([padded.reshape(ids.shape[0], -1), end], axis=1)
+
+
+class _ForwardClock:
+    """Counts the model's forward calls and notes when the first one (the prefill) returned."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        self.model = model
+        self.calls = 0
+        self.start = self.first_end = self.end = 0.0
+
+    def _hook(self, *_: Any) -> None:
+        self.calls += 1
+        if self.calls == 1:
+            self.first_end = time.perf_counter()
+
+    def __enter__(self) -> _ForwardClock:
+        self._handle = self.model.register_forward_hook(self._hook)
+        self.start = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.end = time.perf_counter()
+        self._handle.remove()
+
+
+def _counters(jacobi: Any, passes: int) -> dict[str, Any]:
+    """Jacobi's per-block counters, or their autoregressive equivalent (one token per pass)."""
+    if jacobi is None:
+        return {"horizon": 1, "iterations": [passes], "fixed_tokens": 0, "accepted_per_iteration": [1] * passes}
+    return {
+        "horizon": jacobi.horizon,
+        "iterations": list(jacobi.iterations),
+        "fixed_tokens": jacobi.fixed_tokens,
+        "accepted_per_iteration": list(jacobi.accepted_per_iteration),
+    }
+
+
+def _select(value: Any, rows: list[int]) -> Any:
+    """Rows of a per-sample tensor (or the value itself when it is shared by the batch)."""
+    if isinstance(value, torch.Tensor) and value.dim() >= 1 and value.shape[0] > 1:
+        return value[rows]
+    return value
+
+
+class VLAPolicy:
+    """Model + tokenizer + action/state discretisation + chunk format: observations in, action chunks out."""
+
+    def __init__(
+        self,
+        model: LlavaForConditionalGeneration,
+        tokenizer: PreTrainedTokenizerFast,
+        config: VLAConfig,
+        normalizer: ActionNormalizer,
+        state_normalizer: ActionNormalizer | None = None,
+    ) -> None:
+        check_action_vocab(tokenizer, config.n_bins)
+        rows = model.get_output_embeddings().weight.shape[0]
+        if config.vocab_size != len(tokenizer) or rows != len(tokenizer):
+            raise ValueError(
+                f"vocabulary sizes differ: config {config.vocab_size}, tokenizer {len(tokenizer)}, LM head {rows}"
+            )
+        if normalizer.action_dim != config.action_dim:
+            raise ValueError(f"normalizer has {normalizer.action_dim} dims, config.action_dim={config.action_dim}")
+        self.config = config
+        self.tokenizer = tokenizer
+        self.normalizer = normalizer
+        self.state_normalizer = state_normalizer
+        self.processor = VLAProcessor(tokenizer, config, state_normalizer)
+        self.ids = self.processor.ids
+        self.action_tokenizer = ActionTokenizer(config.vocab_size, config.n_bins, config.action_low, config.action_high)
+        self.chunk_format = ChunkFormat(
+            config.chunk_size, config.action_dim, self.ids.begin_action, self.ids.end_action
+        )
+        check_format(self.chunk_format, self.action_tokenizer)
+        self._zero_ids = self._zero_action_ids() if config.zero_bin else None
+        self.model = enable(model).eval()
+
+    @classmethod
+    def create(
+        cls,
+        config: VLAConfig,
+        normalizer: ActionNormalizer,
+        state_normalizer: ActionNormalizer | None = None,
+        texts: Sequence[str] = (),
+        pad_to_multiple_of: int | None = None,
+    ) -> VLAPolicy:
+        """A fresh (untrained) policy: tokenizer from ``texts`` (the instructions), then a matching model."""
+        tokenizer = build_vla_tokenizer(
+            texts,
+            template=config.prompt_template,
+            state_bins=config.state_bins,
+            n_bins=config.n_bins,
+            pad_to_multiple_of=pad_to_multiple_of,
+        )
+        config = config.replace(vocab_size=len(tokenizer))
+        return cls(build_small_vla(config, token_ids(tokenizer)), tokenizer, config, normalizer, state_normalizer)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    def to(self, *args: Any, **kwargs: Any) -> VLAPolicy:
+        self.model.to(*args, **kwargs)
+        return self
+
+    # ---------------------------------------------------------------- actions <-> tokens
+
+    def encode_actions(self, actions: ArrayLike) -> NDArray[np.int64]:
+        """Action token ids (same shape) for raw actions ``[..., D]``: normalise, then bin."""
+        return self.action_tokenizer.encode(self.normalizer.normalize(actions))
+
+    def chunk_labels(self, actions: ArrayLike) -> NDArray[np.int64]:
+        """Training targets ``[..., m * D + 1]``: the action tokens of chunks ``[..., m, D]`` and the end token."""
+        ids = self.encode_actions(actions)
+        body = ids.reshape(*ids.shape[:-2], self.chunk_format.n_action_tokens)
+        end = np.full((*body.shape[:-1], 1), self.chunk_format.end_token_id, dtype=np.int64)
+        return np.concatenate([body, end], axis=-1)
+
+    def _zero_action_ids(self) -> NDArray[np.int64]:
+        """Per dimension, the id whose bin holds the raw action 0, or -1 where 0 is outside the range."""
+        zero = np.zeros(self.config.action_dim)
+        normalized = self.normalizer.normalize(zero)
+        inside = np.isclose(self.normalizer.unnormalize(normalized), 0.0, atol=1e-12)
+        inside &= (normalized >= self.config.action_low) & (normalized <= self.config.action_high)
+        return np.where(inside, self.action_tokenizer.encode(normalized), -1)
+
+    def decode_tokens(self, ids: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.bool_], list[str | None]]:
+        """Raw actions ``[B, m, D]`` (NaN in malformed rows), validity per row, and the reasons."""
+        ids = np.asarray(ids, dtype=np.int64)
+        parsed = parse_chunks(ids, self.action_tokenizer, self.chunk_format, strict=False, pad_token_id=self.ids.pad)
+        actions = self.normalizer.unnormalize(parsed.actions)
+        if self._zero_ids is not None:
+            body = ids[:, : self.chunk_format.n_action_tokens].reshape(actions.shape)
+            actions = np.where(parsed.valid[:, None, None] & (body == self._zero_ids), 0.0, actions)
+        return actions, parsed.valid, parsed.errors
+
+    # ---------------------------------------------------------------- decoding
+
+    def _init_spec(self, init: Any, warm_start: Any, batch_size: int) -> Any:
+        """What ``generate(init=...)`` gets: a warm start as guesses per position, else ``init`` as is."""
+        if warm_start is None:
+            return init
+        if isinstance(warm_start, torch.Tensor) and not warm_start.dtype.is_floating_point:
+            return warm_start.long()
+        arr = np.asarray(warm_start)
+        if arr.dtype.kind in "iu":
+            return torch.as_tensor(arr, dtype=torch.long)
+        arr = arr.astype(np.float64)
+        arr = arr[None] if arr.ndim == 2 else arr
+        if arr.ndim != 3 or arr.shape[0] not in (1, batch_size) or arr.shape[2] != self.config.action_dim:
+            raise ValueError(f"warm_start actions must be [k, D] or [B, k, D] with D={self.config.action_dim}")
+        guess = warm_start_ids(self.encode_actions(arr), self.config.chunk_size, self.chunk_format.end_token_id)
+        return torch.as_tensor(guess, dtype=torch.long)
+
+    def generate_tokens(
+        self,
+        batch: dict[str, torch.Tensor],
+        *,
+        decoding: str = "jacobi",
+        horizon: int | None = None,
+        init: Any = "random",
+        seed: int | None = 0,
+        constrained: bool = False,
+    ) -> tuple[torch.LongTensor, dict[str, Any]]:
+        """Generated ids ``[B, <= m * D + 1]`` for a processor batch, with decoding counters and timings.
+
+        ``horizon``, ``init`` and ``seed`` only steer Jacobi's speed, never its output; autoregressive
+        decoding ignores them.
+        """
+        if decoding not in DECODINGS:
+            raise ValueError(f"unknown decoding {decoding!r}: use one of {DECODINGS}")
+        device, dtype = self.device, next(self.model.parameters()).dtype
+        inputs = {
+            "input_ids": batch["input_ids"].to(device),
+            "attention_mask": batch["attention_mask"].to(device),
+            "pixel_values": batch["pixel_values"].to(device=device, dtype=dtype),
+        }
+        prompt_length = inputs["input_ids"].shape[1]
+        options: dict[str, Any] = {"return_dict_in_generate": True, "do_sample": False}
+        options["max_new_tokens"] = self.chunk_format.n_action_tokens + 1
+        if constrained:
+            grammar = ActionGrammar(prompt_length, self.chunk_format, self.action_tokenizer)
+            options["logits_processor"] = LogitsProcessorList([grammar])
+        if decoding == "jacobi":
+            action_ids = torch.as_tensor(self.action_tokenizer.action_token_ids)
+            options.update(horizon=horizon, init=init, init_token_ids=action_ids, seed=seed)
+        with torch.no_grad(), _ForwardClock(self.model) as clock:
+            out = self.model.generate(**inputs, decoding=decoding, **options)
+        new = out.sequences[:, prompt_length:]
+        stats = {
+            "decoding": decoding,
+            "batch_size": int(new.shape[0]),
+            "new_tokens": int(new.shape[1]),
+            "forward_passes": clock.calls - 1,
+            **_counters(getattr(out, "jacobi", None), clock.calls - 1),
+            "prefill_time_s": clock.first_end - clock.start,
+            "decode_time_s": clock.end - clock.first_end,
+            "constrained": constrained,
+        }
+        return new, stats
+
+    def predict_action_chunks(
+        self,
+        images: Sequence[Images],
+        instructions: Sequence[str] | str,
+        states: ArrayLike | None = None,
+        *,
+        decoding: str = "jacobi",
+        horizon: int | None = None,
+        init: Any = "random",
+        warm_start: Any = None,
+        seed: int | None = 0,
+        constrained: bool = False,
+        on_malformed: str = "raise",
+    ) -> tuple[NDArray[np.float64], dict[str, Any]]:
+        """Action chunks ``[B, m, D]`` (raw units) for a batch of observations, and decoding stats.
+
+        decoding: "jacobi" (PD-VLA; same chunk as greedy AR) or "autoregressive". horizon: Jacobi block
+        size (default: all ``m * D + 1`` tokens). init: "random" (random action tokens, the paper),
+        "pad", "repeat", or guesses per position. warm_start: the previous chunk's unexecuted actions
+        ``[B, k, D]`` (raw units) as Jacobi's initial guess; overrides ``init``. constrained: mask the
+        logits to the action grammar (always well-formed). on_malformed: "raise" raises
+        ``MalformedChunkError`` naming the row; "constrained" decodes the malformed rows again with the
+        grammar mask and lists them in ``stats["fallback_rows"]``. Falling back to plain AR would not
+        help: Jacobi's output *is* the AR output, so AR would return the same malformed chunk.
+
+        stats: forward passes after the prefill, iterations per block, fixed tokens, token ids, and the
+        seconds spent preprocessing, in the prefill, decoding and detokenising; ``tokens_per_s`` counts
+        generated tokens over prefill + decode + detokenise.
+        """
+        if on_malformed not in MALFORMED_POLICIES:
+            raise ValueError(f"on_malformed must be one of {MALFORMED_POLICIES}, got {on_malformed!r}")
+        start = time.perf_counter()
+        batch = self.processor(images, instructions, states)
+        prepared = time.perf_counter()
+        spec = self._init_spec(init, warm_start, len(images))
+        decode = self._decoder(batch, decoding=decoding, horizon=horizon, init=spec, seed=seed)
+        ids, stats = decode(list(range(len(images))), constrained)
+        detokenize_start = time.perf_counter()
+        actions, valid, _ = self.decode_tokens(ids.cpu().numpy())
+        stats["fallback_rows"] = []
+        if not valid.all():
+            actions, stats = self._handle_malformed(ids, actions, valid, stats, decode, on_malformed)
+        end = time.perf_counter()
+        stats["preprocess_time_s"] = prepared - start
+        stats["detokenize_time_s"] = end - detokenize_start
+        timed = stats["prefill_time_s"] + stats["decode_time_s"] + stats["detokenize_time_s"]
+        stats["total_time_s"] = end - start
+        stats["tokens_per_s"] = stats["batch_size"] * stats["new_tokens"] / max(timed, 1e-12)
+        return actions, stats
+
+    def _decoder(self, batch: dict[str, torch.Tensor], **options: Any) -> Callable[[list[int], bool], Any]:
+        """``decode(rows, constrained)``: generate for a subset of the batch's rows."""
+        per_row = {k: v for k, v in batch.items() if k != "pixel_values"}
+        pixels = batch["pixel_values"].view(
+            len(batch["input_ids"]), self.config.num_images, *batch["pixel_values"].shape[1:]
+        )
+
+        def decode(rows: list[int], constrained: bool) -> tuple[torch.LongTensor, dict[str, Any]]:
+            sub = {k: v[rows] for k, v in per_row.items()}
+            sub["pixel_values"] = pixels[rows].flatten(0, 1)
+            init = _select(options["init"], rows) if len(rows) < len(batch["input_ids"]) else options["init"]
+            ids, stats = self.generate_tokens(sub, **{**options, "init": init}, constrained=constrained)
+            stats["token_ids"] = ids.cpu().numpy()
+            return ids, stats
+
+        return decode
+
+    def _handle_malformed(
+        self,
+        ids: torch.LongTensor,
+        actions: NDArray[np.float64],
+        valid: NDArray[np.bool_],
+        stats: dict[str, Any],
+        decode: Callable[[list[int], bool], Any],
+        on_malformed: str,
+    ) -> tuple[NDArray[np.float64], dict[str, Any]]:
+        if on_malformed == "raise" or stats["constrained"]:
+            parse_chunks(ids.cpu().numpy(), self.action_tokenizer, self.chunk_format, pad_token_id=self.ids.pad)
+        rows = [int(r) for r in np.flatnonzero(~valid)]
+        _, retry = decode(rows, True)
+        fixed, fixed_valid, errors = self.decode_tokens(retry["token_ids"])
+        if not fixed_valid.all():  # pragma: no cover - the grammar makes this impossible
+            raise RuntimeError(f"constrained decoding still produced malformed chunks: {errors}")
+        actions = actions.copy()
+        actions[rows] = fixed
+        stats["fallback_rows"] = rows
+        stats["fallback_token_ids"] = retry["token_ids"]
+        stats["fallback_forward_passes"] = retry["forward_passes"]
+        for key in ("prefill_time_s", "decode_time_s"):
+            stats[key] += retry[key]
+        return actions, stats
+
+    def predict_action_chunk(
+        self,
+        images: Images,
+        instruction: str,
+        state: ArrayLike | None = None,
+        *,
+        warm_start: Any = None,
+        **options: Any,
+    ) -> tuple[NDArray[np.float64], dict[str, Any]]:
+        """One observation: actions ``[m, D]`` and stats (options as in ``predict_action_chunks``)."""
+        if warm_start is not None and not isinstance(warm_start, torch.Tensor):
+            arr = np.asarray(warm_start)
+            warm_start = arr[None] if arr.ndim == (1 if arr.dtype.kind in "iu" else 2) else arr
+        states = None if state is None else np.asarray(state, dtype=np.float64)[None]
+        actions, stats = self.predict_action_chunks([images], [instruction], states, warm_start=warm_start, **options)
+        return actions[0], stats
+
+    # ---------------------------------------------------------------- persistence
+
+    def save_assets(self, folder: str | os.PathLike[str]) -> None:
+        """Everything but the weights: tokenizer, VLA config, normaliser statistics."""
+        folder = Path(folder)
+        self.tokenizer.save_pretrained(folder)
+        (folder / CONFIG_NAME).write_text(self.config.to_json(), encoding="utf-8")
+        self.normalizer.save(folder / NORMALIZER_NAME)
+        if self.state_normalizer is not None:
+            self.state_normalizer.save(folder / STATE_NORMALIZER_NAME)
+
+    def save_pretrained(self, folder: str | os.PathLike[str]) -> None:
+        """Weights (safetensors), generation config, tokenizer, normalisers and VLA config, written atomically."""
+        with atomic_directory(folder) as tmp:
+            self.model.save_pretrained(tmp)
+            self.save_assets(tmp)
+
+    @staticmethod
+    def load_assets(
+        folder: str | os.PathLike[str],
+    ) -> tuple[PreTrainedTokenizerFast, VLAConfig, ActionNormalizer, ActionNormalizer | None]:
+        folder = Path(folder)
+        tokenizer = PreTrainedTokenizerFast.from_pretrained(str(folder), local_files_only=True)
+        config = VLAConfig.from_json((folder / CONFIG_NAME).read_text(encoding="utf-8"))
+        normalizer = ActionNormalizer.load(folder / NORMALIZER_NAME)
+        state_path = folder / STATE_NORMALIZER_NAME
+        return tokenizer, config, normalizer, ActionNormalizer.load(state_path) if state_path.exists() else None
+
+    @classmethod
+    def from_pretrained(
+        cls, folder: str | os.PathLike[str], device: str | torch.device | None = None, dtype: torch.dtype | None = None
+    ) -> VLAPolicy:
+        """Load a policy written by ``save_pretrained`` (local folder only, nothing from the Hub)."""
+        tokenizer, config, normalizer, state_normalizer = cls.load_assets(folder)
+        kwargs = {} if dtype is None else {"dtype": dtype}
+        model = LlavaForConditionalGeneration.from_pretrained(str(folder), local_files_only=True, **kwargs)
+        policy = cls(model, tokenizer, config, normalizer, state_normalizer)
+        return policy.to(device) if device is not None else policy
