@@ -6,4 +6,6 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 import torch  # noqa: E402
 
-torch.set_num_threads(1)  # on 2 shared cores, 2 threads made parts of the suite 30x slower
+# Tiny matmuls gain nothing from threads: on 2 shared cores, 2 threads made parts of the suite ~30x
+# slower, and one thread keeps training bitwise reproducible.
+torch.set_num_threads(1)

@@ -28,15 +28,6 @@ TEXT_ARCHITECTURES = tuple(a for a in ARCHITECTURES if a not in MULTIMODAL_ARCHI
 _CACHE: dict[tuple, torch.nn.Module] = {}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread() -> Iterator[None]:
-    """Tiny matmuls gain nothing from threads; on a loaded 2-core box 2 threads ran ~30x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def tiny(arch: str, **kwargs) -> torch.nn.Module:
     """Models are cheap but not free on 2 cores: build each configuration once per session."""
     key = (arch, tuple(sorted(kwargs.items(), key=lambda kv: kv[0])))
@@ -169,9 +160,7 @@ def test_padded_batch_matches_single_rows(arch: str) -> None:
     for row in range(3):
         keep = inputs["attention_mask"][row].bool()
         single = {
-            k: v[row : row + 1][:, keep]
-            if k in ("input_ids", "attention_mask", "token_type_ids")
-            else v[row : row + 1]
+            k: v[row : row + 1][:, keep] if k in ("input_ids", "attention_mask", "token_type_ids") else v[row : row + 1]
             for k, v in inputs.items()
         }
         alone = model.generate(**single, max_new_tokens=8, do_sample=False)[0, int(keep.sum()) :]
@@ -212,9 +201,7 @@ def test_float64_greedy_matches_float32() -> None:
         outs = []
         for dtype in (torch.float32, torch.float64):
             model = tiny(arch, dtype=dtype)
-            outs.append(
-                model.generate(**tiny_inputs(model, batch_size=4, seed=5), max_new_tokens=12, do_sample=False)
-            )
+            outs.append(model.generate(**tiny_inputs(model, batch_size=4, seed=5), max_new_tokens=12, do_sample=False))
         assert torch.equal(outs[0], outs[1]), arch
 
 
@@ -232,9 +219,7 @@ def test_greedy_continuation_depends_on_positions(arch: str) -> None:
         ids = tiny_inputs(model, batch_size=batch, prompt_len=length, seed=7)["input_ids"]
         pos = torch.arange(length).expand(batch, -1)
         ref = greedy_without_cache(model, ids, pos, steps)
-        generated = model.generate(
-            ids, attention_mask=torch.ones_like(ids), max_new_tokens=steps, do_sample=False
-        )
+        generated = model.generate(ids, attention_mask=torch.ones_like(ids), max_new_tokens=steps, do_sample=False)
         stop = (ref == EOS_TOKEN_ID).cumsum(1) > 0  # generate pads after EOS; compare up to it
         assert torch.equal(generated[:, length:][~stop], ref[~stop])  # the reference loop is right
         gen = torch.Generator().manual_seed(0)

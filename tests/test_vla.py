@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -48,15 +47,6 @@ SMALL = dict(  # small enough to train in seconds on two shared cores
     vision_intermediate_size=64,
 )
 M, D = SMALL["chunk_size"], SMALL["action_dim"]
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread() -> Iterator[None]:
-    """Tiny matmuls gain nothing from threads, and one thread keeps training bitwise reproducible."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def synthetic(n: int, config: VLAConfig, seed: int = 0):
