@@ -36,8 +36,6 @@ def prepare_for_rollback(cache: Any, max_length: int) -> bool:
     """
     if cache is None:
         return False
-    if isinstance(cache, tuple):
-        return True
     if hasattr(cache, "activate_past_recording"):
         cache.activate_past_recording()
         return bool(getattr(cache, "is_croppable", True))
@@ -52,13 +50,11 @@ def prepare_for_rollback(cache: Any, max_length: int) -> bool:
 
 def cache_length(cache: Any) -> int:
     """Number of positions the cache holds."""
-    if isinstance(cache, tuple):
-        return int(cache[0][0].shape[-2]) if cache else 0
     return int(cache.get_seq_length())
 
 
 def rollback(cache: Any, current: int, keep: int) -> Any:
-    """Forget positions ``keep .. current-1`` of ``cache`` and return the cache (new object for tuples).
+    """Forget positions ``keep .. current-1`` of ``cache`` and return the cache.
 
     ``current`` is the length the decoder tracks. Layers with ``crop`` crop; static layers without
     it (4.57, 5.5) get their stale slots zeroed, since they count their length as non-zero slots.
@@ -68,8 +64,6 @@ def rollback(cache: Any, current: int, keep: int) -> Any:
         raise CacheRollbackError(f"cannot roll a cache of length {current} forward to {keep}")
     if drop == 0:
         return cache
-    if isinstance(cache, tuple):
-        return tuple(tuple(t[..., :keep, :] for t in layer) for layer in cache)
     layers = _layers(cache)
     if not layers and hasattr(cache, "crop"):
         layers = [cache]

@@ -11,12 +11,9 @@ asked, is decoded again under the action grammar (see ``predict_action_chunks``)
 
 from __future__ import annotations
 
-import contextlib
 import os
-import shutil
 import time
-import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +27,7 @@ from transformers.generation.logits_process import LogitsProcessor, LogitsProces
 from ..actions import ActionNormalizer, ActionTokenizer
 from ..api import DECODINGS, enable
 from ..chunking import ChunkFormat, check_format, parse_chunks
+from ..io import atomic_directory
 from .configuration_vla import VLAConfig
 from .processor_vla import Images, VLAProcessor
 from .tokenizer_vla import VLATokenIds, build_vla_tokenizer, check_action_vocab, token_ids
@@ -37,9 +35,7 @@ from .tokenizer_vla import VLATokenIds, build_vla_tokenizer, check_action_vocab,
 __all__ = [
     "ActionGrammar",
     "VLAPolicy",
-    "atomic_directory",
     "build_small_vla",
-    "replace_directory",
     "vla_generation_config",
     "warm_start_ids",
 ]
@@ -139,40 +135,6 @@ class ActionGrammar(LogitsProcessor):
         else:
             allowed[self.fmt.end_token_id] = True
         return scores.masked_fill(~allowed, float("-inf"))
-
-
-# --------------------------------------------------------------------------------------------------
-# saving
-# --------------------------------------------------------------------------------------------------
-
-
-def replace_directory(source: Path, target: Path) -> None:
-    """Rename ``source`` to ``target``; an existing ``target`` is renamed aside first, deleted last.
-
-    Readers therefore see either the old or the new complete folder at ``target``, never a partial one.
-    """
-    old = None
-    if target.exists():
-        old = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
-        os.replace(target, old)
-    os.replace(source, target)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
-@contextlib.contextmanager
-def atomic_directory(target: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield a temp folder beside ``target``; on success it replaces ``target``, on error it is removed."""
-    target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f".{target.name}.tmp-{uuid.uuid4().hex[:8]}")
-    tmp.mkdir()
-    try:
-        yield tmp
-        replace_directory(tmp, target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 # --------------------------------------------------------------------------------------------------

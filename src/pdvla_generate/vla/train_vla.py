@@ -35,8 +35,9 @@ from transformers import get_scheduler
 
 from ..actions import ActionNormalizer
 from ..chunking import IGNORE_INDEX, training_labels
+from ..io import replace_directory
 from .configuration_vla import VLAConfig
-from .modeling_vla import VLAPolicy, build_small_vla, replace_directory
+from .modeling_vla import VLAPolicy, build_small_vla
 from .processor_vla import Images
 from .tokenizer_vla import token_ids
 
