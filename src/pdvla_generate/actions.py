@@ -207,9 +207,7 @@ class ActionNormalizer:
         if missing:
             raise ValueError(f"mode {mode!r} needs statistics {list(_REQUIRED[mode])}; missing {missing}")
         self.mode = mode
-        self.stats: dict[str, NDArray[np.float64]] = {
-            k: _as_vector(k, stats[k]) for k in _STAT_KEYS if k in stats
-        }
+        self.stats: dict[str, NDArray[np.float64]] = {k: _as_vector(k, stats[k]) for k in _STAT_KEYS if k in stats}
         dims = {k: v.shape[0] for k, v in self.stats.items()}
         if len(set(dims.values())) != 1:
             raise ValueError(f"all statistics must have the same length, got {dims}")
@@ -237,9 +235,7 @@ class ActionNormalizer:
         return f"ActionNormalizer(mode={self.mode!r}, action_dim={self.action_dim}, mask={mask})"
 
     @classmethod
-    def from_stats(
-        cls, stats: Mapping[str, Any], mode: str = "q99", mask: ArrayLike | None = None
-    ) -> ActionNormalizer:
+    def from_stats(cls, stats: Mapping[str, Any], mode: str = "q99", mask: ArrayLike | None = None) -> ActionNormalizer:
         """Build from a statistics dict (keys among q01, q99, mean, std, min, max, optional mask).
 
         OpenVLA's nested ``{"action": {...}}`` layout is accepted too. An explicit ``mask``

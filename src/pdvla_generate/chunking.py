@@ -61,9 +61,7 @@ class ChunkFormat:
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise TypeError(f"ChunkFormat.{name} must be an int, got {type(value).__name__}")
         if self.chunk_size < 1 or self.action_dim < 1:
-            raise ValueError(
-                f"chunk_size and action_dim must be >= 1, got {self.chunk_size} and {self.action_dim}"
-            )
+            raise ValueError(f"chunk_size and action_dim must be >= 1, got {self.chunk_size} and {self.action_dim}")
         if self.begin_token_id < 0 or self.end_token_id < 0:
             raise ValueError("begin_token_id and end_token_id must be non-negative token ids")
         if self.begin_token_id == self.end_token_id:
@@ -105,9 +103,7 @@ def encode_chunk(actions: ArrayLike, tokenizer: ActionTokenizer, fmt: ChunkForma
     arr = np.asarray(actions, dtype=np.float64)
     expected = (fmt.chunk_size, fmt.action_dim)
     if arr.ndim not in (2, 3) or arr.shape[-2:] != expected:
-        raise ValueError(
-            f"actions must have shape {list(expected)} or [B, *{list(expected)}], got {arr.shape}"
-        )
+        raise ValueError(f"actions must have shape {list(expected)} or [B, *{list(expected)}], got {arr.shape}")
     body = tokenizer.encode(arr).reshape(*arr.shape[:-2], fmt.n_action_tokens)  # row-major = time-major
     begin = np.full((*arr.shape[:-2], 1), fmt.begin_token_id, dtype=np.int64)
     end = np.full((*arr.shape[:-2], 1), fmt.end_token_id, dtype=np.int64)

@@ -1,11 +1,11 @@
-"""``pdvla`` command line: ``pdvla bench ...`` and ``pdvla demo``."""
+"""``pdvla`` command line: ``pdvla bench ...``, ``pdvla demo`` and ``pdvla sim ...`` (needs the robot extras)."""
 
 from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
 
-COMMANDS = ("bench", "demo")
+COMMANDS = ("bench", "demo", "sim")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -18,6 +18,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from .bench import main as bench_main
 
         bench_main(rest)
+    elif command == "sim":
+        from .sim.cli import main as sim_main
+
+        sim_main(rest)
     else:
         from .demo import main as demo_main
 

@@ -153,17 +153,13 @@ def _vision_kwargs() -> dict[str, Any]:
     }
 
 
-def _multimodal_config(
-    arch: str, vocab_size: int, sliding_window: int | None, overrides: dict[str, Any]
-) -> Any:
+def _multimodal_config(arch: str, vocab_size: int, sliding_window: int | None, overrides: dict[str, Any]) -> Any:
     image_id = vocab_size - 1
     text_overrides = dict(overrides.pop("text_config", None) or {})
     vision_overrides = dict(overrides.pop("vision_config", None) or {})
     if arch == "llava":
         text = _text_config("llama", vocab_size, sliding_window, text_overrides)
-        vision = transformers.CLIPVisionConfig(
-            projection_dim=VISION_HIDDEN, **{**_vision_kwargs(), **vision_overrides}
-        )
+        vision = transformers.CLIPVisionConfig(projection_dim=VISION_HIDDEN, **{**_vision_kwargs(), **vision_overrides})
         n_img = (vision.image_size // vision.patch_size) ** 2  # "default" strategy drops CLS
         kw = {
             "vision_config": vision,
@@ -386,9 +382,7 @@ def build_tiny_model(
     return model
 
 
-def constant_logits_model(
-    arch: str = "llama", *, token_id: int | None = None, **kwargs: Any
-) -> PreTrainedModel:
+def constant_logits_model(arch: str = "llama", *, token_id: int | None = None, **kwargs: Any) -> PreTrainedModel:
     """A tiny model whose logits ignore the input: every position predicts ``token_id``.
 
     The LM head weight is zeroed and a bias is added (``logits = 0 @ h + b``), so greedy decoding

@@ -1,0 +1,157 @@
+"""LeRobot configuration of the PD-VLA policy (``--policy.type=pdvla``).
+
+The policy normalises and tokenises for itself (OpenVLA-style q01/q99 bins for actions, discretised
+proprioception in the prompt), so the dataset statistics and task texts it was built from are stored
+*in this config*: a checkpoint's ``config.json`` rebuilds exactly the same tokenizer and
+normalisers, and ``model.safetensors`` holds the weights -- LeRobot's own two-file layout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import NormalizationMode
+from lerobot.optim.optimizers import AdamWConfig
+
+from ..api import DECODINGS
+from ..vla.configuration_vla import VLAConfig
+
+__all__ = ["INITS", "PDVLAConfig"]
+
+INITS = ("random", "pad", "repeat", "warm_start")
+
+
+@PreTrainedConfig.register_subclass("pdvla")
+@dataclass
+class PDVLAConfig(PreTrainedConfig):
+    """Chunking, decoding and model size of a small LLaVA-style VLA decoded with PD-VLA.
+
+    decoding: "jacobi" (parallel fixed-point decoding, same actions as greedy AR) or "autoregressive".
+    horizon: Jacobi block size (None: the whole chunk, ``chunk_size * action_dim + 1`` tokens).
+    init: Jacobi's initial guess: "random" action tokens (the paper), "pad", "repeat", or
+    "warm_start" (the previous chunk's unexecuted actions, shifted; the first chunk uses "random").
+    on_malformed: what a chunk that breaks the action grammar does; the fallback rows are logged.
+    """
+
+    n_obs_steps: int = 1
+    chunk_size: int = 5
+    n_action_steps: int = 5
+    decoding: str = "jacobi"
+    horizon: int | None = None
+    init: str = "random"
+    on_malformed: str = "constrained"  # re-decode a malformed chunk under the action grammar ("raise": error)
+    instruction: str = ""  # used when a batch carries no "task"
+    n_bins: int = 256
+    zero_bin: bool = True
+    state_bins: int = 256
+    normalizer_mode: str = "q99"
+    image_size: int = 32
+    patch_size: int = 8
+    text_hidden_size: int = 128
+    text_intermediate_size: int = 256
+    text_layers: int = 4
+    text_heads: int = 4
+    vision_hidden_size: int = 64
+    vision_layers: int = 2
+    seed: int = 0
+    # Filled in from the dataset when the policy is first built; saved with every checkpoint.
+    tasks: list[str] = field(default_factory=list)
+    action_stats: dict[str, list[float]] | None = None
+    state_stats: dict[str, list[float]] | None = None
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ENV": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+    optimizer_lr: float = 1e-3
+    optimizer_weight_decay: float = 0.0
+    optimizer_grad_clip_norm: float = 1.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.decoding not in DECODINGS:
+            raise ValueError(f"decoding must be one of {DECODINGS}, got {self.decoding!r}")
+        if self.init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
+        if not 1 <= self.n_action_steps <= self.chunk_size:
+            raise ValueError(f"need 1 <= n_action_steps <= chunk_size, got {self.n_action_steps}, {self.chunk_size}")
+        if self.n_obs_steps != 1:
+            raise ValueError(f"pdvla reads one observation per step, got n_obs_steps={self.n_obs_steps}")
+        if self.horizon is not None and self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1 or None, got {self.horizon}")
+
+    @property
+    def state_keys(self) -> list[str]:
+        """Proprioception and environment-state inputs, concatenated in this order into the prompt."""
+        return [k for k, ft in self.input_features.items() if ft.type.name in ("STATE", "ENV")]
+
+    @property
+    def camera_keys(self) -> list[str]:
+        return [k for k, ft in self.input_features.items() if ft.type.name == "VISUAL"]
+
+    @property
+    def action_dim(self) -> int:
+        (feature,) = self.output_features.values()
+        return int(feature.shape[0])
+
+    @property
+    def state_dim(self) -> int:
+        return sum(int(self.input_features[k].shape[0]) for k in self.state_keys)
+
+    def vla_config(self) -> VLAConfig:
+        """The underlying VLA's config for these features."""
+        cameras = tuple(k.rsplit(".", 1)[-1] for k in self.camera_keys)
+        if not cameras:
+            raise ValueError("pdvla needs at least one camera among the input features (observation.images.*)")
+        return VLAConfig(
+            chunk_size=self.chunk_size,
+            action_dim=self.action_dim,
+            n_bins=self.n_bins,
+            zero_bin=self.zero_bin,
+            normalizer_mode=self.normalizer_mode,
+            state_dim=self.state_dim,
+            state_bins=self.state_bins,
+            num_images=len(cameras),
+            camera_names=cameras,
+            image_size=self.image_size,
+            patch_size=self.patch_size,
+            text_hidden_size=self.text_hidden_size,
+            text_intermediate_size=self.text_intermediate_size,
+            text_layers=self.text_layers,
+            text_heads=self.text_heads,
+            text_kv_heads=self.text_heads,
+            vision_hidden_size=self.vision_hidden_size,
+            vision_intermediate_size=2 * self.vision_hidden_size,
+            vision_layers=self.vision_layers,
+            seed=self.seed,
+        )
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay, grad_clip_norm=self.optimizer_grad_clip_norm
+        )
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    def validate_features(self) -> None:
+        if not self.camera_keys:
+            raise ValueError("pdvla needs at least one camera among the input features (observation.images.*)")
+        if len(self.output_features) != 1:
+            raise ValueError(f"pdvla predicts one action feature, got {list(self.output_features)}")
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None

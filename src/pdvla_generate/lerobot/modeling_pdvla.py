@@ -1,0 +1,177 @@
+"""``PDVLAPolicy``: the package's small VLA as a LeRobot policy, decoded with PD-VLA.
+
+It follows LeRobot's chunking convention: ``select_action`` pops from a queue of ``n_action_steps``
+actions and refills it from ``predict_action_chunk`` when empty. Decoding (``jacobi`` or
+``autoregressive``), the Jacobi horizon and the initial guess (including a warm start from the
+previous chunk) come from the config and never change the actions, only the time to get them.
+Every chunk's decoding counters are appended to ``decode_log`` for evaluation.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION
+from torch import Tensor
+
+from ..actions import ActionNormalizer
+from ..vla.modeling_vla import VLAPolicy
+from ..vla.train_vla import TrainingCollator, VLASample, action_loss
+from .configuration_pdvla import PDVLAConfig
+
+__all__ = ["PDVLAPolicy", "stats_lists"]
+
+_STAT_KEYS = ("q01", "q99", "mean", "std", "min", "max")
+
+
+def stats_lists(stats: Mapping[str, Any] | None, keys: list[str]) -> dict[str, list[float]] | None:
+    """LeRobot dataset statistics of ``keys`` (concatenated per statistic) as plain lists for the config."""
+    if not stats or not all(k in stats for k in keys) or not keys:
+        return None
+    return {
+        s: np.concatenate([np.asarray(stats[k][s], dtype=np.float64).reshape(-1) for k in keys]).tolist()
+        for s in _STAT_KEYS
+        if all(s in stats[k] for k in keys)
+    }
+
+
+class PDVLAPolicy(PreTrainedPolicy):
+    config_class = PDVLAConfig
+    name = "pdvla"
+
+    def __init__(
+        self,
+        config: PDVLAConfig,
+        dataset_stats: Mapping[str, Any] | None = None,
+        dataset_meta: Any = None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(config)
+        config.validate_features()
+        if config.action_stats is None:
+            config.action_stats = stats_lists(dataset_stats, [ACTION])
+            config.state_stats = stats_lists(dataset_stats, config.state_keys)
+        if not config.tasks and dataset_meta is not None:
+            config.tasks = [str(t) for t in dataset_meta.tasks.index]
+        if config.action_stats is None:
+            raise ValueError(
+                "pdvla needs the dataset's action statistics: train it on a dataset (lerobot-train --dataset...) "
+                "or load a checkpoint (--policy.path=...)"
+            )
+        vla_config = config.vla_config()
+        normalizer = ActionNormalizer.from_stats(config.action_stats, mode=config.normalizer_mode)
+        state_normalizer = ActionNormalizer.from_stats(config.state_stats) if config.state_stats else None
+        texts = [*config.tasks, config.instruction]
+        self.vla = VLAPolicy.create(vla_config, normalizer, state_normalizer, texts=texts)
+        self.model = self.vla.model
+        self.collate = TrainingCollator(self.vla)
+        self.reset()
+
+    # ---------------------------------------------------------------- LeRobot interface
+
+    def get_optim_params(self) -> Any:
+        return self.parameters()
+
+    def reset(self) -> None:
+        self._queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self._previous: np.ndarray | None = None
+        self.decode_log: list[dict[str, Any]] = []
+
+    def _samples(self, batch: Mapping[str, Any], actions: Tensor | None = None) -> list[VLASample]:
+        """Per-row images (CHW float tensors), instruction, concatenated state and (for training) chunk."""
+        size = len(batch[self.config.camera_keys[0]])
+        tasks = batch.get("task") or [self.config.instruction] * size
+        states = torch.cat([batch[k].float().reshape(size, -1) for k in self.config.state_keys], -1).cpu().numpy()
+        rows = []
+        for i in range(size):
+            images = [batch[k][i] for k in self.config.camera_keys]
+            chunk = None if actions is None else actions[i].detach().cpu().numpy().astype(np.float64)
+            rows.append(VLASample(images, str(tasks[i]), states[i] if self.config.state_keys else None, chunk))
+        return rows
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Any]]:
+        """Cross-entropy on the action tokens and the end token of each chunk."""
+        inputs = self.collate(self._samples(batch, batch[ACTION]))
+        labels = inputs.pop("labels")
+        device = next(self.model.parameters()).device
+        logits = self.model(**{k: v.to(device) for k, v in inputs.items()}).logits
+        loss, accuracy = action_loss(logits, labels)
+        return loss, {"token_accuracy": float(accuracy)}
+
+    def _warm_start(self) -> np.ndarray | None:
+        """The previous chunk's unexecuted actions, or its last action when it was executed in full."""
+        if self.config.init != "warm_start" or self._previous is None:
+            return None
+        tail = self._previous[:, self.config.n_action_steps :]
+        return tail if tail.shape[1] else self._previous[:, -1:]
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        """Action chunks ``[B, chunk_size, action_dim]`` in the dataset's units."""
+        samples = self._samples(batch)
+        init = "random" if self.config.init == "warm_start" else self.config.init
+        actions, stats = self.vla.predict_action_chunks(
+            [s.images for s in samples],
+            [s.instruction for s in samples],
+            None if samples[0].state is None else np.stack([s.state for s in samples]),
+            decoding=self.config.decoding,
+            horizon=self.config.horizon,
+            init=init,
+            warm_start=self._warm_start(),
+            seed=self.config.seed,
+            on_malformed=self.config.on_malformed,
+        )
+        self._previous = actions
+        self.decode_log.append({k: v for k, v in stats.items() if not isinstance(v, np.ndarray)})
+        device = batch[self.config.camera_keys[0]].device
+        return torch.as_tensor(actions, dtype=torch.float32, device=device)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        if not self._queue:
+            chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
+            self._queue.extend(chunk.transpose(0, 1))
+        return self._queue.popleft()
+
+    @property
+    def queue_empty(self) -> bool:
+        """True when the next ``select_action`` will run the model (and so needs a fresh observation)."""
+        return not self._queue
+
+    # ---------------------------------------------------------------- from the package's own trainer
+
+    @classmethod
+    def from_vla(cls, vla: VLAPolicy, config: PDVLAConfig) -> PDVLAPolicy:
+        """Wrap a ``VLAPolicy`` trained by ``pdvla_generate.vla.train_vla``: same weights, tokenizer, statistics.
+
+        ``config`` needs the features and ``tasks`` (the training instructions, from which the
+        tokenizer is rebuilt and checked); shape and size fields are taken from the trained policy.
+        """
+        vc = vla.config
+        fields = ("chunk_size", "n_bins", "zero_bin", "state_bins", "normalizer_mode", "image_size", "patch_size")
+        sizes = ("text_hidden_size", "text_intermediate_size", "text_layers", "text_heads", "vision_hidden_size")
+        for name in (*fields, *sizes, "vision_layers", "seed"):
+            setattr(config, name, getattr(vc, name))
+        config.n_action_steps = min(config.n_action_steps, vc.chunk_size)
+        config.action_stats = _normalizer_lists(vla.normalizer)
+        config.state_stats = None if vla.state_normalizer is None else _normalizer_lists(vla.state_normalizer)
+        policy = cls(config)
+        if policy.vla.tokenizer.get_vocab() != vla.tokenizer.get_vocab():
+            raise ValueError(
+                "the rebuilt tokenizer differs from the trained one: pass the training tasks in config.tasks"
+            )
+        policy.model.load_state_dict(vla.model.state_dict())
+        return policy
+
+
+def _normalizer_lists(normalizer: ActionNormalizer) -> dict[str, list[float]]:
+    """A normaliser's statistics (and its mask, when some dimension is left alone) as config lists."""
+    lists = {k: v.tolist() for k, v in normalizer.stats.items()}
+    if not normalizer.mask.all():
+        lists["mask"] = normalizer.mask.astype(float).tolist()
+    return lists

@@ -1,0 +1,238 @@
+"""``pdvla sim {record,train,eval,demo}``: demonstrations, training and AR-vs-Jacobi evaluation in MuJoCo.
+
+    pdvla sim record --env so101 --episodes 400 --out data/so101_pick_place
+    pdvla sim train --dataset data/so101_pick_place --out runs/so101 --steps 3000
+    pdvla sim eval --policy runs/so101/lerobot --env so101 --episodes 50
+    pdvla sim demo          # the shipped checkpoint, a few episodes per setting, prints the table
+
+``train`` uses the package's accelerate trainer and exports a LeRobot checkpoint
+(``<out>/lerobot``: ``config.json`` + ``model.safetensors``) that ``lerobot-eval --policy.path``
+loads as well; ``lerobot-train --policy.type=pdvla`` trains the same policy through LeRobot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = ["ENVS", "SimEnv", "export_lerobot", "main", "train_policy"]
+
+REPO_ROOT = Path(__file__).resolve().parents[3]
+SHIPPED_CHECKPOINT = REPO_ROOT / "checkpoints" / "so101_pdvla"
+
+
+@dataclass(frozen=True)
+class SimEnv:
+    """How to make, demonstrate and name one simulated task."""
+
+    name: str
+    repo_id: str
+    fps: int
+    robot_type: str
+    make: Callable[..., Any]
+    collect: Callable[..., Any]
+
+
+def _so101() -> SimEnv:
+    from . import so101
+
+    return SimEnv("so101", "pdvla/so101_pick_place", 10, "so101", so101.make_so101_env, so101.collect_so101_episode)
+
+
+def _aloha() -> SimEnv:
+    from . import aloha
+
+    return SimEnv("aloha", "pdvla/aloha_transfer_cube", 50, "aloha", aloha.make_aloha_env, aloha.collect_aloha_episode)
+
+
+ENVS: dict[str, Callable[[], SimEnv]] = {"so101": _so101, "aloha": _aloha}
+
+
+def sim_env(name: str) -> SimEnv:
+    if name not in ENVS:
+        raise SystemExit(f"unknown env {name!r}: use one of {sorted(ENVS)}")
+    return ENVS[name]()
+
+
+# --------------------------------------------------------------------------------------------------
+# record
+# --------------------------------------------------------------------------------------------------
+
+
+def record(args: argparse.Namespace) -> None:
+    from .record import record_dataset
+
+    env = sim_env(args.env)
+    live = env.make(image_size=args.image_size) if args.env == "so101" else None
+    collect = (lambda s: env.collect(s, live)) if live is not None else env.collect
+    seeds = range(args.first_seed, args.first_seed + args.episodes)
+    try:
+        summary = record_dataset(collect, seeds, args.out, env.repo_id, env.fps, env.robot_type, args.videos)
+    finally:
+        if live is not None:
+            live.close()
+    print(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in vars(summary).items()}, indent=2))
+
+
+# --------------------------------------------------------------------------------------------------
+# train and export
+# --------------------------------------------------------------------------------------------------
+
+
+def train_policy(
+    dataset_root: str | Path,
+    out_dir: str | Path,
+    steps: int,
+    chunk_size: int = 5,
+    batch_size: int = 32,
+    lr: float = 1e-3,
+    weight_decay: float = 0.01,
+    vla_overrides: dict[str, Any] | None = None,
+    seed: int = 0,
+) -> Path:
+    """Train the small VLA on a LeRobotDataset and export it as a LeRobot checkpoint; returns its folder."""
+    from ..vla.configuration_vla import VLAConfig
+    from ..vla.train_vla import train
+    from .record import load_lerobot_dataset, samples_from_lerobot
+
+    dataset = load_lerobot_dataset(dataset_root)
+    samples = samples_from_lerobot(dataset, chunk_size)
+    cameras = tuple(k.rsplit(".", 1)[-1] for k in dataset.meta.camera_keys)
+    state = samples.states()
+    config = VLAConfig(
+        chunk_size=chunk_size,
+        action_dim=samples.actions().shape[-1],
+        state_dim=0 if state is None else state.shape[1],
+        num_images=len(cameras),
+        camera_names=cameras,
+        zero_bin=True,
+        seed=seed,
+    ).replace(**(vla_overrides or {}))
+    result = train(
+        config, samples, out_dir, steps, lr, batch_size, seed=seed, weight_decay=weight_decay,
+        warmup_steps=min(100, steps // 10), save_every=max(1, steps // 5),
+    )  # fmt: skip
+    return export_lerobot(result.policy, dataset, Path(out_dir) / "lerobot")
+
+
+def export_lerobot(vla: Any, dataset: Any, folder: str | Path, **config: Any) -> Path:
+    """A LeRobot ``pdvla`` checkpoint of a trained ``VLAPolicy`` (written to a temp folder, then renamed)."""
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from ..io import atomic_directory
+    from ..lerobot.configuration_pdvla import PDVLAConfig
+    from ..lerobot.modeling_pdvla import PDVLAPolicy
+    from ..lerobot.processor_pdvla import make_pdvla_pre_post_processors
+
+    features = dataset_to_policy_features(dataset.meta.features)
+    outputs = {k: f for k, f in features.items() if k == "action"}
+    inputs = {k: f for k, f in features.items() if k != "action"}
+    tasks = [str(t) for t in dataset.meta.tasks.index]
+    cfg = PDVLAConfig(input_features=inputs, output_features=outputs, tasks=tasks, device="cpu", **config)
+    policy = PDVLAPolicy.from_vla(vla, cfg)
+    with atomic_directory(folder) as tmp:
+        policy.save_pretrained(tmp)
+        for pipeline in make_pdvla_pre_post_processors(policy.config):
+            pipeline.save_pretrained(tmp)
+    return Path(folder)
+
+
+def train_command(args: argparse.Namespace) -> None:
+    overrides = json.loads(args.vla_config) if args.vla_config else None
+    folder = train_policy(
+        args.dataset, args.out, args.steps, args.chunk_size, args.batch_size, args.lr, args.weight_decay, overrides,
+        args.seed,
+    )  # fmt: skip
+    print(f"LeRobot checkpoint: {folder}  (lerobot-eval --policy.path={folder} --env.type=so101_pdvla)")
+
+
+# --------------------------------------------------------------------------------------------------
+# evaluate
+# --------------------------------------------------------------------------------------------------
+
+
+def load_policy(path: str | Path) -> Any:
+    from ..lerobot.modeling_pdvla import PDVLAPolicy
+
+    if not (Path(path) / "config.json").exists():
+        raise SystemExit(f"{path} is not a pdvla LeRobot checkpoint (no config.json); run `pdvla sim train` first")
+    return PDVLAPolicy.from_pretrained(str(path))
+
+
+def run_eval(
+    policy_path: str | Path, env_name: str, seeds: Sequence[int], out: str | Path, settings: Sequence[Any] | None = None
+) -> list[dict[str, Any]]:
+    from .evaluate import default_settings, evaluate, markdown_table, write_results
+
+    policy = load_policy(policy_path)
+    cfg = policy.config
+    chosen = settings or default_settings(cfg.action_dim, cfg.chunk_size * cfg.action_dim + 1, cfg.chunk_size)
+    env = sim_env(env_name)
+    records = evaluate(policy, env.make, env_name, chosen, seeds)
+    write_results(records, out, {"policy": str(policy_path)})
+    print(markdown_table(records))
+    broken = [r["setting"] for r in records if r["same_actions_as_ar"] is False]
+    if broken:
+        raise SystemExit(f"Jacobi actions differ from AR for {broken}")
+    return records
+
+
+def eval_command(args: argparse.Namespace) -> None:
+    seeds = range(args.first_seed, args.first_seed + args.episodes)
+    run_eval(args.policy, args.env, seeds, args.out)
+
+
+def demo_command(args: argparse.Namespace) -> None:
+    """The README's main job: evaluate AR against Jacobi in MuJoCo with the shipped checkpoint."""
+    from .evaluate import Setting
+
+    policy = Path(args.policy)
+    if not (policy / "config.json").exists():
+        raise SystemExit(f"no checkpoint at {policy}; train one: pdvla sim record ... && pdvla sim train ...")
+    n = 21
+    settings = [Setting("autoregressive", chunk_size=5), Setting("jacobi", n, "random", 5), Setting("jacobi", 4)]
+    run_eval(policy, "so101", range(args.episodes), args.out, settings)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    parser = argparse.ArgumentParser(
+        prog="pdvla sim", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("record", help="scripted demonstrations into a LeRobotDataset")
+    p.add_argument("--env", default="so101", choices=sorted(ENVS))
+    p.add_argument("--episodes", type=int, default=400)
+    p.add_argument("--first-seed", type=int, default=1000, help="evaluation uses seeds from 0: keep them apart")
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--videos", action="store_true", help="encode cameras as AV1 video instead of PNG frames")
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(run=record)
+    p = sub.add_parser("train", help="train the small VLA (accelerate) and export a LeRobot checkpoint")
+    p.add_argument("--dataset", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--chunk-size", type=int, default=5)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--vla-config", default=None, help="JSON of VLAConfig overrides, e.g. '{\"text_layers\": 2}'")
+    p.set_defaults(run=train_command)
+    for name, fn, default_episodes in (("eval", eval_command, 50), ("demo", demo_command, 5)):
+        p = sub.add_parser(name, help="closed-loop AR vs Jacobi" if name == "eval" else demo_command.__doc__)
+        p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT if name == "demo" else None,
+                       required=name == "eval")  # fmt: skip
+        p.add_argument("--env", default="so101", choices=sorted(ENVS))
+        p.add_argument("--episodes", type=int, default=default_episodes)
+        p.add_argument("--first-seed", type=int, default=0)
+        p.add_argument("--out", type=Path, default=Path("benchmarks/results") if name == "eval" else Path("demo_out"))
+        p.set_defaults(run=fn)
+    args = parser.parse_args(argv)
+    args.run(args)

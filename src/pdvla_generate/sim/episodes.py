@@ -1,0 +1,44 @@
+"""One recorded demonstration or rollout, in LeRobot's feature names.
+
+Experts (``so101.py``, ``aloha.py``) produce ``Episode`` objects; ``record.py`` writes them into a
+LeRobotDataset and ``evaluate.py`` compares rollouts. Keeping the exchange format this small keeps
+the experts free of any dataset code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["ACTION", "ENV_STATE", "IMAGE_PREFIX", "STATE", "Episode"]
+
+ACTION = "action"
+STATE = "observation.state"
+ENV_STATE = "observation.environment_state"
+IMAGE_PREFIX = "observation.images."
+
+
+@dataclass
+class Episode:
+    """Frames (one dict per control step: observation before the step and the action taken) and outcome.
+
+    Frame keys are LeRobot feature names: ``observation.images.<camera>`` (uint8 ``H x W x 3``),
+    ``observation.state`` and ``observation.environment_state`` (float32) and ``action`` (float32).
+    """
+
+    task: str
+    seed: int
+    frames: list[dict[str, np.ndarray]] = field(default_factory=list)
+    success: bool = False
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def actions(self) -> np.ndarray:
+        """All actions ``[T, D]``."""
+        return np.stack([f[ACTION] for f in self.frames]) if self.frames else np.zeros((0, 0), np.float32)
+
+    def cameras(self) -> list[str]:
+        """Camera names present in the frames."""
+        return [k[len(IMAGE_PREFIX) :] for k in self.frames[0] if k.startswith(IMAGE_PREFIX)] if self.frames else []

@@ -1,0 +1,249 @@
+"""Closed-loop evaluation of a ``pdvla`` policy in MuJoCo: AR against Jacobi, per setting and seed.
+
+Every setting runs the same seeds. Greedy Jacobi decoding must give the autoregressive actions, so
+each Jacobi episode's action sequence is compared with the AR episode of the same seed and chunking
+(``same_actions_as_ar``), not just its success. Execution frequency counts actions delivered per
+second of policy compute (prefill, decoding and detokenising, as the paper's Hz), so the
+simulator's own cost does not dilute the comparison. Results go to ``sim_eval.json`` (the record
+keys are a contract other tools read), a Markdown table and two PNG plots, all written atomically.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from ..bench import machine_info
+from ..io import atomic_write_json, atomic_write_text
+
+__all__ = [
+    "EpisodeResult",
+    "Setting",
+    "default_settings",
+    "evaluate",
+    "markdown_table",
+    "plot_results",
+    "rollout",
+    "summarize",
+]
+
+RECORD_KEYS = (
+    "env", "decoding", "horizon", "init", "chunk_size", "episodes", "success_rate", "avg_episode_length", "hz",
+    "tokens_per_s", "forward_passes_per_chunk", "fixed_tokens", "same_actions_as_ar",
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One evaluated configuration. ``chunk_size`` is the number of actions executed per model call."""
+
+    decoding: str
+    horizon: int | None = None
+    init: str = "random"
+    chunk_size: int | None = None
+
+    @property
+    def label(self) -> str:
+        chunk = f" c{self.chunk_size}" if self.chunk_size else ""
+        if self.decoding == "autoregressive":
+            return f"AR{chunk}"
+        return f"Jacobi h{self.horizon or 'l'} {self.init}{chunk}"
+
+
+def default_settings(action_dim: int, n_tokens: int, chunk_size: int) -> list[Setting]:
+    """AR; Jacobi with horizons {D, 16, l} (the paper's {7, 16, 37}); warm start; chunk 1 against m."""
+    horizons = sorted({action_dim, min(16, n_tokens), n_tokens})
+    settings = [Setting("autoregressive", chunk_size=chunk_size)]
+    settings += [Setting("jacobi", h, "random", chunk_size) for h in horizons]
+    settings.append(Setting("jacobi", n_tokens, "warm_start", chunk_size))
+    if chunk_size > 1:
+        settings += [Setting("autoregressive", chunk_size=1), Setting("jacobi", n_tokens, "random", 1)]
+    return settings
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    success: bool
+    length: int
+    actions: np.ndarray
+    chunks: list[dict[str, Any]]
+
+
+def configure(policy: Any, setting: Setting) -> None:
+    """Point a ``PDVLAPolicy`` at a setting (decoding knobs never change its weights)."""
+    cfg = policy.config
+    cfg.decoding, cfg.horizon, cfg.init = setting.decoding, setting.horizon, setting.init
+    cfg.n_action_steps = setting.chunk_size or cfg.chunk_size
+    policy.reset()
+
+
+def _batch(obs: dict[str, Any], task: str) -> dict[str, Any]:
+    from lerobot.envs.utils import preprocess_observation
+
+    batch = preprocess_observation({k: v for k, v in obs.items()})
+    batch["task"] = [task]
+    return batch
+
+
+def rollout(policy: Any, env: Any, seed: int) -> EpisodeResult:
+    """One episode. The camera is rendered only for the observations the policy will read."""
+    policy.reset()
+    obs, _ = env.reset(seed=seed)
+    actions, success, done = [], False, False
+    while not done:
+        with torch.no_grad():
+            action = policy.select_action(_batch(obs, env.task))[0].cpu().numpy()
+        actions.append(action)
+        obs, _, terminated, truncated, info = env.step(action, render=policy.queue_empty)
+        success = success or bool(info["is_success"])
+        done = terminated or truncated
+    return EpisodeResult(seed, success, len(actions), np.stack(actions), list(policy.decode_log))
+
+
+def summarize(
+    env_name: str, setting: Setting, results: Sequence[EpisodeResult], reference: Sequence[EpisodeResult] | None
+) -> dict[str, Any]:
+    """One ``sim_eval.json`` record from the episodes of a setting (``reference``: AR, same seeds)."""
+    chunks = [c for r in results for c in r.chunks]
+    compute = sum(c["prefill_time_s"] + c["decode_time_s"] + c["detokenize_time_s"] for c in chunks)
+    tokens = sum(c["new_tokens"] * c["batch_size"] for c in chunks)
+    delivered = sum(r.length for r in results)
+    per_chunk = [c["new_tokens"] / (c["prefill_time_s"] + c["decode_time_s"] + c["detokenize_time_s"]) for c in chunks]
+    same = None
+    if setting.decoding == "jacobi" and reference is not None:
+        same = all(
+            a.actions.shape == b.actions.shape and np.array_equal(a.actions, b.actions)
+            for a, b in zip(results, reference, strict=True)
+        )
+    return {
+        "env": env_name,
+        "setting": setting.label,
+        "decoding": setting.decoding,
+        "horizon": setting.horizon if setting.decoding == "jacobi" else None,
+        "init": setting.init if setting.decoding == "jacobi" else None,
+        "chunk_size": setting.chunk_size,
+        "episodes": len(results),
+        "seeds": [r.seed for r in results],
+        "success_rate": float(np.mean([r.success for r in results])),
+        "successes": [bool(r.success) for r in results],
+        "avg_episode_length": float(np.mean([r.length for r in results])),
+        "hz": delivered / compute if compute else None,
+        "tokens_per_s": tokens / compute if compute else None,
+        "tokens_per_s_min": float(np.min(per_chunk)),
+        "tokens_per_s_max": float(np.max(per_chunk)),
+        "forward_passes_per_chunk": float(np.mean([c["forward_passes"] for c in chunks])),
+        "fixed_tokens": float(np.mean([c["fixed_tokens"] for c in chunks])),
+        "chunks": len(chunks),
+        "fallback_chunks": sum(1 for c in chunks if c.get("fallback_rows")),
+        "compute_time_s": compute,
+        "same_actions_as_ar": same,
+    }
+
+
+def evaluate(
+    policy: Any,
+    make_env: Callable[[], Any],
+    env_name: str,
+    settings: Sequence[Setting],
+    seeds: Sequence[int],
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Run every setting on every seed; Jacobi settings are checked against AR with the same chunking."""
+    env = make_env()
+    references: dict[int | None, list[EpisodeResult]] = {}
+    records = []
+    try:
+        for setting in settings:
+            configure(policy, setting)
+            bar = tqdm(seeds, desc=setting.label, disable=not progress)
+            results = []
+            for seed in bar:
+                results.append(rollout(policy, env, int(seed)))
+                bar.set_postfix(success=f"{np.mean([r.success for r in results]):.2f}")
+            if setting.decoding == "autoregressive":
+                references[setting.chunk_size] = results
+            records.append(summarize(env_name, setting, results, references.get(setting.chunk_size)))
+    finally:
+        env.close()
+    return records
+
+
+def markdown_table(records: Sequence[dict[str, Any]]) -> str:
+    head = "| env | setting | episodes | success | avg length | Hz | tokens/s | passes/chunk | fixed | same as AR |"
+    rows = [head, "|" + "---|" * 10]
+    for r in records:
+        same = "" if r["same_actions_as_ar"] is None else ("yes" if r["same_actions_as_ar"] else "**no**")
+        rows.append(
+            f"| {r['env']} | {r['setting']} | {r['episodes']} | {r['success_rate']:.2f} | "
+            f"{r['avg_episode_length']:.1f} | {r['hz']:.1f} | {r['tokens_per_s']:.0f} | "
+            f"{r['forward_passes_per_chunk']:.2f} | {r['fixed_tokens']:.2f} | {same} |"
+        )
+    return "\n".join(rows) + "\n"
+
+
+def plot_results(records: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]:
+    """``sim_eval_success_hz.png`` (bars per setting) and ``sim_eval_speed.png`` (tokens/s min/avg/max)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = [f"{r['env']}\n{r['setting']}" for r in records]
+    x = np.arange(len(records))
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(max(6, 1.2 * len(records)), 7), sharex=True)
+    ax1.bar(x, [r["success_rate"] for r in records], color="tab:green")
+    ax1.set_ylabel("success rate")
+    ax1.set_ylim(0, 1.05)
+    ax2.bar(x, [r["hz"] for r in records], color="tab:blue")
+    ax2.set_ylabel("execution frequency (Hz)")
+    ax2.set_xticks(x, labels, rotation=30, ha="right", fontsize=8)
+    fig.tight_layout()
+    paths = [out_dir / "sim_eval_success_hz.png", out_dir / "sim_eval_speed.png"]
+    _save_figure(fig, paths[0])
+    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(records)), 4))
+    avg = np.array([r["tokens_per_s"] for r in records])
+    low = avg - np.array([r["tokens_per_s_min"] for r in records])
+    high = np.array([r["tokens_per_s_max"] for r in records]) - avg
+    ax.errorbar(x, avg, yerr=np.stack([low, high]), fmt="o", capsize=6)
+    ax.set_xticks(x, labels, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("decoding speed (tokens/s): min / avg / max")
+    fig.tight_layout()
+    _save_figure(fig, paths[1])
+    return paths
+
+
+def _save_figure(fig: Any, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def write_results(records: Sequence[dict[str, Any]], out_dir: str | Path, extra: dict[str, Any] | None = None) -> Path:
+    """``sim_eval.json`` (``{"machine", "runs"}``), ``sim_eval.md`` and the plots, each written atomically."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    payload = {"machine": machine_info(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **(extra or {})}
+    payload["runs"] = list(records)
+    path = atomic_write_json(out_dir / "sim_eval.json", payload)
+    atomic_write_text(out_dir / "sim_eval.md", markdown_table(records))
+    plot_results(records, out_dir)
+    return path
+
+
+def settings_from_dicts(items: Sequence[dict[str, Any]]) -> list[Setting]:
+    return [Setting(**item) for item in items]
+
+
+def settings_to_dicts(settings: Sequence[Setting]) -> list[dict[str, Any]]:
+    return [asdict(s) for s in settings]

@@ -1,0 +1,160 @@
+"""Scripted demonstrations into a local LeRobotDataset (v3), and back out as VLA training samples.
+
+Only successful demonstrations are written: a failed one is dropped and counted, so a policy never
+imitates a miss. The dataset is built in a temporary folder beside its target and renamed into
+place when complete, so a crash mid-collection leaves any earlier dataset untouched and never a
+half-written one.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from ..io import atomic_directory
+from .episodes import ACTION, ENV_STATE, IMAGE_PREFIX, STATE, Episode
+
+__all__ = ["RecordSummary", "dataset_features", "load_lerobot_dataset", "record_dataset", "samples_from_lerobot"]
+
+SUMMARY_NAME = "pdvla_record.json"
+
+
+def dataset_features(frame: dict[str, np.ndarray], use_videos: bool = False) -> dict[str, dict[str, Any]]:
+    """LeRobot feature specs for one frame's keys (images as ``image`` or ``video``, the rest float32)."""
+    features: dict[str, dict[str, Any]] = {}
+    for key, value in frame.items():
+        if key.startswith(IMAGE_PREFIX):
+            kind = "video" if use_videos else "image"
+            features[key] = {"dtype": kind, "shape": tuple(value.shape), "names": ["height", "width", "channels"]}
+        else:
+            names = [f"{key.rsplit('.', 1)[-1]}_{i}" for i in range(value.shape[0])]
+            features[key] = {"dtype": "float32", "shape": tuple(value.shape), "names": names}
+    return features
+
+
+@dataclass
+class RecordSummary:
+    root: Path
+    episodes: int
+    frames: int
+    failed: int
+    failed_seeds: list[int]
+    time_s: float
+
+
+def record_dataset(
+    collect: Callable[[int], Episode],
+    seeds: Sequence[int],
+    root: str | Path,
+    repo_id: str,
+    fps: int,
+    robot_type: str | None = None,
+    use_videos: bool = False,
+    progress: bool = True,
+) -> RecordSummary:
+    """Run ``collect(seed)`` for every seed and write the successful episodes to ``root``.
+
+    ``root`` is replaced only when the whole dataset has been written; ``pdvla_record.json`` beside
+    LeRobot's metadata says which seeds failed.
+    """
+    import time
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    start = time.perf_counter()
+    root = Path(root)
+    dataset = None
+    frames = 0
+    failed: list[int] = []
+    bar = tqdm(seeds, desc=f"record {repo_id}", disable=not progress)
+    with atomic_directory(root) as tmp:
+        tmp.rmdir()  # LeRobotDataset.create insists on making the folder itself
+        try:
+            for seed in bar:
+                episode = collect(int(seed))
+                if episode.success:
+                    if dataset is None:
+                        features = dataset_features(episode.frames[0], use_videos)
+                        dataset = LeRobotDataset.create(
+                            repo_id, fps, features, root=tmp, robot_type=robot_type, use_videos=use_videos
+                        )
+                    for frame in episode.frames:
+                        dataset.add_frame({**frame, "task": episode.task})
+                    dataset.save_episode()
+                    frames += len(episode)
+                else:
+                    failed.append(int(seed))
+                bar.set_postfix(kept=bar.n + 1 - len(failed), failed=len(failed))
+        except BaseException:
+            if dataset is not None:  # flush LeRobot's writers now, or they write into the removed temp folder later
+                dataset.finalize()
+            raise
+        if dataset is None:
+            raise RuntimeError(f"all {len(failed)} demonstrations failed; nothing to record (seeds {failed[:10]}...)")
+        dataset.finalize()
+        kept = len(seeds) - len(failed)
+        summary = {"episodes": kept, "frames": frames, "failed": len(failed), "failed_seeds": failed}
+        (tmp / SUMMARY_NAME).write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    return RecordSummary(root, kept, frames, len(failed), failed, time.perf_counter() - start)
+
+
+def load_lerobot_dataset(root: str | Path, repo_id: str | None = None) -> Any:
+    """A local LeRobotDataset (nothing from the Hub); ``repo_id`` defaults to the folder name."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    if not (root / "meta" / "info.json").exists():
+        raise FileNotFoundError(f"{root} holds no LeRobotDataset (meta/info.json is missing); record one first")
+    return LeRobotDataset(repo_id or root.name, root=root)
+
+
+def _to_numpy(value: Any) -> np.ndarray:
+    return value.numpy() if hasattr(value, "numpy") else np.asarray(value)
+
+
+def samples_from_lerobot(
+    dataset: Any,
+    chunk_size: int,
+    state_keys: Sequence[str] = (STATE, ENV_STATE),
+    camera_keys: Sequence[str] | None = None,
+    episodes: Sequence[int] | None = None,
+) -> Any:
+    """A ``VLADataset`` from a LeRobotDataset: per frame its images, task, concatenated state and the
+    chunk of the next ``chunk_size`` actions of the same episode (padded with its last action)."""
+    from ..vla.train_vla import VLADataset, VLASample, chunk_actions
+
+    table = dataset.hf_dataset.with_format(None)
+    cameras = list(camera_keys if camera_keys is not None else dataset.meta.camera_keys)
+    keys = [k for k in state_keys if k in dataset.meta.features]
+    episode_index = np.asarray(table["episode_index"])
+    tasks = dataset.meta.tasks.index.tolist()
+    task_index = np.asarray(table["task_index"])
+    actions = np.asarray(table[ACTION], dtype=np.float64)
+    states = np.concatenate([np.asarray(table[k], dtype=np.float64) for k in keys], axis=1) if keys else None
+    wanted = np.unique(episode_index) if episodes is None else np.asarray(episodes)
+    samples = []
+    for ep in wanted:
+        rows = np.flatnonzero(episode_index == ep)
+        chunks = chunk_actions(actions[rows], chunk_size)
+        for i, row in enumerate(rows):
+            item = dataset[int(row)] if cameras else None
+            images = [_image_hwc(item[c]) for c in cameras] if cameras else []
+            state = None if states is None else states[row]
+            samples.append(VLASample(images, tasks[int(task_index[row])], state, chunks[i]))
+    return VLADataset(samples)
+
+
+def _image_hwc(value: Any) -> np.ndarray:
+    """LeRobot hands images as float CHW in [0, 1]; the VLA processor takes uint8 HWC arrays."""
+    arr = _to_numpy(value)
+    if arr.ndim == 3 and arr.shape[0] in (1, 3) and arr.shape[-1] not in (1, 3):
+        arr = np.moveaxis(arr, 0, -1)
+    if arr.dtype != np.uint8:
+        arr = np.clip(np.rint(arr * 255.0), 0, 255).astype(np.uint8)
+    return arr

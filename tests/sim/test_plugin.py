@@ -1,0 +1,139 @@
+"""The LeRobot plugin: registration, LeRobot's own train/eval CLIs, a trained checkpoint, and AR == Jacobi
+actions in closed loop."""
+
+import importlib.metadata
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.envs.configs import EnvConfig
+from lerobot.envs.utils import env_to_policy_features
+from lerobot.policies.factory import get_policy_class
+from lerobot.utils.import_utils import register_third_party_plugins
+
+from pdvla_generate.lerobot import PDVLAConfig, SO101PDVLAEnv
+from pdvla_generate.lerobot.modeling_pdvla import PDVLAPolicy
+from pdvla_generate.sim.evaluate import Setting, configure, evaluate, summarize
+from pdvla_generate.sim.record import load_lerobot_dataset, samples_from_lerobot
+from pdvla_generate.sim.so101 import make_so101_env
+from pdvla_generate.vla import VLAPolicy
+
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
+
+
+def test_plugin_registers_through_lerobots_discovery():
+    assert importlib.metadata.distribution("lerobot_policy_pdvla")
+    register_third_party_plugins()
+    assert "pdvla" in PreTrainedConfig.get_known_choices()
+    assert get_policy_class("pdvla") is PDVLAPolicy
+    assert EnvConfig.get_choice_class("so101_pdvla") is SO101PDVLAEnv
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [({"decoding": "beam"}, "decoding must be one of"), ({"init": "zeros"}, "init must be one of"),
+     ({"n_action_steps": 6}, "n_action_steps <= chunk_size"), ({"horizon": 0}, "horizon must be >= 1")],
+)  # fmt: skip
+def test_bad_config_is_a_clear_error(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        PDVLAConfig(**kwargs)
+
+
+def test_policy_without_statistics_says_how_to_get_them():
+    policy_features = env_to_policy_features(SO101PDVLAEnv(image_size=32))
+    config = PDVLAConfig(
+        input_features={k: f for k, f in policy_features.items() if k != "action"},
+        output_features={"action": policy_features["action"]},
+    )
+    with pytest.raises(ValueError, match="train it on a dataset"):
+        PDVLAPolicy(config)
+
+
+def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    done = subprocess.run(args, cwd=cwd, env=ENV, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return done
+
+
+def test_lerobot_train_then_lerobot_eval(so101_dataset, tmp_path):
+    out = tmp_path / "train"
+    _run([str(BIN / "lerobot-train"), "--dataset.repo_id=pdvla/test_so101", f"--dataset.root={so101_dataset}",
+          "--policy.type=pdvla", "--policy.push_to_hub=false", "--policy.device=cpu", "--policy.text_layers=1",
+          "--policy.text_hidden_size=64", f"--output_dir={out}", "--steps=2", "--batch_size=4", "--env_eval_freq=0",
+          "--save_freq=2", "--log_freq=1", "--num_workers=0", "--wandb.enable=false"], tmp_path)  # fmt: skip
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    assert (checkpoint / "model.safetensors").exists() and (checkpoint / "config.json").exists()
+    assert json.loads((checkpoint / "config.json").read_text())["type"] == "pdvla"
+    _run([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=so101_pdvla", "--env.image_size=32",
+          "--env.episode_length=6", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu",
+          f"--output_dir={tmp_path / 'eval'}"], tmp_path)  # fmt: skip
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1 and info["overall"]["pc_success"] == 0.0
+
+
+def _observation(dataset, index: int) -> dict:
+    item = dataset[index]
+    batch = {k: v[None] for k, v in item.items() if k.startswith("observation.")}
+    batch["task"] = [item["task"]]
+    return batch
+
+
+def test_trained_checkpoint_loads_and_decodes_the_same_chunk_both_ways(so101_checkpoint, so101_dataset):
+    policy = PDVLAPolicy.from_pretrained(str(so101_checkpoint))
+    dataset = load_lerobot_dataset(so101_dataset)
+    chunks = {}
+    for setting in (Setting("autoregressive"), Setting("jacobi"), Setting("jacobi", 4, "pad")):
+        configure(policy, setting)
+        chunks[setting.label] = [policy.predict_action_chunk(_observation(dataset, i)) for i in (0, 20, 40)]
+    reference = chunks.pop("AR")
+    for label, got in chunks.items():
+        assert all(torch.equal(a, b) for a, b in zip(reference, got, strict=True)), label
+    assert reference[0].shape == (1, 5, 4)
+    assert policy.decode_log[-1]["forward_passes"] < 20 * 2  # Jacobi reports its own pass count
+
+    vla = VLAPolicy.from_pretrained(so101_checkpoint.parent / "final")  # the trainer's own folder, one call
+    sample = samples_from_lerobot(dataset, 5, episodes=[0])[20]
+    args = (sample.images, sample.instruction, sample.state)
+    ar, _ = vla.predict_action_chunk(*args, decoding="autoregressive", on_malformed="constrained")
+    jacobi, _ = vla.predict_action_chunk(*args, decoding="jacobi", on_malformed="constrained")
+    np.testing.assert_array_equal(ar, jacobi)
+    assert ar.shape == (5, 4) and np.isfinite(ar).all()
+
+
+def test_select_action_queues_n_action_steps(so101_checkpoint, so101_dataset):
+    policy = PDVLAPolicy.from_pretrained(str(so101_checkpoint))
+    configure(policy, Setting("jacobi", chunk_size=3))
+    obs = _observation(load_lerobot_dataset(so101_dataset), 0)
+    actions = [policy.select_action(obs) for _ in range(7)]
+    assert len(policy.decode_log) == 3  # model calls at steps 0, 3 and 6
+    chunk = policy.predict_action_chunk(obs)[0]
+    assert torch.equal(torch.stack([a[0] for a in actions[:3]]), chunk[:3])
+
+
+def test_closed_loop_jacobi_gives_ar_actions_on_every_seed(so101_checkpoint):
+    policy = PDVLAPolicy.from_pretrained(str(so101_checkpoint))
+    settings = [Setting("autoregressive", chunk_size=5), Setting("jacobi", 21, "random", 5),
+                Setting("jacobi", 4, "random", 5), Setting("jacobi", 21, "warm_start", 5)]  # fmt: skip
+    records = evaluate(policy, lambda: make_so101_env(32, max_steps=12), "so101", settings, [0, 1], progress=False)
+    assert [r["same_actions_as_ar"] for r in records] == [None, True, True, True]
+    ar = records[0]
+    assert ar["forward_passes_per_chunk"] == 20 and ar["avg_episode_length"] == 12
+    assert all(r["hz"] > 0 and r["tokens_per_s"] > 0 for r in records)
+
+
+def test_same_actions_check_can_fail():
+    from pdvla_generate.sim.evaluate import EpisodeResult
+
+    chunk = {"prefill_time_s": 0.01, "decode_time_s": 0.01, "detokenize_time_s": 0.0, "new_tokens": 21,
+             "batch_size": 1, "forward_passes": 5, "fixed_tokens": 1}  # fmt: skip
+    ar = [EpisodeResult(0, False, 2, np.zeros((2, 4)), [chunk])]
+    jacobi = [EpisodeResult(0, False, 2, np.array([[0, 0, 0, 0], [0, 0, 1e-6, 0]]), [chunk])]
+    assert summarize("so101", Setting("jacobi"), jacobi, ar)["same_actions_as_ar"] is False
+    assert summarize("so101", Setting("jacobi"), ar, ar)["same_actions_as_ar"] is True
