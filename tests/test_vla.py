@@ -284,9 +284,34 @@ def test_zero_bin_decodes_raw_zero_exactly() -> None:
     )  # 0 is below q01: clipped to the edge bin, not snapped
     plain = VLAPolicy.create(config.replace(zero_bin=False), normalizer, policy.state_normalizer, texts=INSTRUCTIONS)
     assert (plain.decode_tokens(ids[None])[0][0, :, 0] != 0.0).all()
+    short = np.concatenate([ids[None, :9], [[policy.ids.end_action]]], axis=1)  # stopped early: malformed
+    actions, valid, errors = policy.decode_tokens(short)
+    assert not valid[0] and np.isnan(actions[0]).all() and "end token" in errors[0]
 
 
 # ------------------------------------------------------------------------------------------------ persistence
+
+
+def test_ordinal_embeddings_make_neighbouring_bins_alike() -> None:
+    def rows(ordinal: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        policy = VLAPolicy.create(VLAConfig(**SMALL, ordinal_embeddings=ordinal), ActionNormalizer.from_data(
+            np.random.default_rng(0).uniform(-1, 1, (50, D))), texts=INSTRUCTIONS)  # fmt: skip
+        ids = policy.ids
+        first_number = max(ids.pad, ids.unk, ids.bos, ids.eos, ids.image, ids.begin_action, ids.end_action) + 1
+        assert policy.tokenizer.convert_ids_to_tokens([first_number, first_number + 1]) == ["0", "1"]
+        embed = policy.model.get_input_embeddings().weight.detach()
+        head = policy.model.get_output_embeddings().weight.detach()
+        first_action = policy.action_tokenizer.first_action_id
+        return embed[first_number : first_number + 256], embed[first_action:], head[first_action:]
+
+    def similarity(table: torch.Tensor, gap: int) -> float:
+        return torch.nn.functional.cosine_similarity(table[:-gap], table[gap:]).mean().item()
+
+    for table in rows(True):
+        assert similarity(table, 1) > 0.8 > 0.2 > abs(similarity(table, 64))
+        assert table.std().item() == pytest.approx(0.02, rel=0.1)
+    for table in rows(False):  # the control: plain random rows are unrelated
+        assert abs(similarity(table, 1)) < 0.2
 
 
 def test_save_load_round_trip(random_policy: VLAPolicy, tmp_path: Path) -> None:

@@ -137,3 +137,25 @@ def test_same_actions_check_can_fail():
     jacobi = [EpisodeResult(0, False, 2, np.array([[0, 0, 0, 0], [0, 0, 1e-6, 0]]), [chunk])]
     assert summarize("so101", Setting("jacobi"), jacobi, ar)["same_actions_as_ar"] is False
     assert summarize("so101", Setting("jacobi"), ar, ar)["same_actions_as_ar"] is True
+
+
+def test_eval_command_writes_the_results_contract(so101_checkpoint, tmp_path, monkeypatch):
+    from pdvla_generate.sim import cli
+    from pdvla_generate.sim.evaluate import RECORD_KEYS
+
+    short = cli.SimEnv("so101", "t", 10, "so101", lambda: make_so101_env(32, max_steps=8), None)
+    monkeypatch.setitem(cli.ENVS, "so101", lambda: short)
+    cli.main(["eval", "--run", f"so101={so101_checkpoint}", "--episodes", "1", "--out", str(tmp_path)])
+    payload = json.loads((tmp_path / "sim_eval.json").read_text())
+    assert set(payload) >= {"machine", "runs"} and payload["machine"]["cpu_count"]
+    runs = payload["runs"]
+    assert [r["setting"] for r in runs][:2] == ["AR c5", "Jacobi h4 random c5"]
+    for record in runs:
+        assert set(RECORD_KEYS) <= set(record)
+        assert 0.0 <= record["success_rate"] <= 1.0 and record["episodes"] == 1
+        assert record["same_actions_as_ar"] is (None if record["decoding"] == "autoregressive" else True)
+    assert {r["chunk_size"] for r in runs} == {1, 5} and {r["horizon"] for r in runs} >= {4, 16, 21}
+    for name in ("sim_eval.md", "sim_eval_success_hz.png", "sim_eval_speed.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    with pytest.raises(SystemExit):
+        cli.main(["eval", "--run", "mars=somewhere", "--out", str(tmp_path)])

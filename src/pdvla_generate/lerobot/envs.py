@@ -1,15 +1,16 @@
 """LeRobot env configs for the wrapped simulations: ``--env.type=so101_pdvla`` and ``aloha_pdvla``.
 
-They differ from the stock ``so101`` config in what ``lerobot-eval`` needs to score a policy
-honestly: ``info["is_success"]`` is set (the stock env only reports ``succeed``, which lerobot-eval
+They differ from the stock configs in what ``lerobot-eval`` needs to score a policy honestly:
+``info["is_success"]`` is set (the stock SO-101 env only reports ``succeed``, which lerobot-eval
 ignores and then counts every finished episode as a success), and the observation holds the camera
-image *and* the block/goal state (the stock ``image_obs=True`` drops the latter).
+image *and* the object state (the stock SO-101 ``image_obs=True`` drops the block and goal).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from types import ModuleType
+from typing import Any, ClassVar
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
@@ -20,42 +21,57 @@ from ..sim import aloha, so101
 __all__ = ["AlohaPDVLAEnv", "SO101PDVLAEnv"]
 
 
-@EnvConfig.register_subclass("so101_pdvla")
 @dataclass
-class SO101PDVLAEnv(EnvConfig):
-    """SO-101 pick-and-place with random block and goal, a front camera and an honest success flag."""
+class _WrappedEnv(EnvConfig):
+    """Features of a ``sim.env.TaskEnv``: one camera, ``agent_pos``, ``environment_state``, the action."""
 
-    task: str | None = "SO101PickPlace-v0"
-    fps: int = 10
-    episode_length: int = so101.MAX_STEPS
-    image_size: int = 64
+    sim: ClassVar[ModuleType]
+    dims: ClassVar[tuple[int, int, int]]  # action, agent_pos, environment_state
     features: dict[str, PolicyFeature] = field(default_factory=dict)
-    features_map: dict[str, str] = field(
-        default_factory=lambda: {
-            ACTION: ACTION,
-            f"pixels/{so101.CAMERA}": f"{OBS_IMAGES}.{so101.CAMERA}",
-            "agent_pos": OBS_STATE,
-            "environment_state": OBS_ENV_STATE,
-        }
-    )
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def image_shape(self) -> tuple[int, int]:
+        raise NotImplementedError
 
     def __post_init__(self) -> None:
+        pixels = f"pixels/{self.sim.CAMERA}"
+        action, state, env_state = self.dims
         self.features = {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
-            f"pixels/{so101.CAMERA}": PolicyFeature(
-                type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)
-            ),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(so101.STATE_DIM,)),
-            "environment_state": PolicyFeature(type=FeatureType.ENV, shape=(so101.ENV_STATE_DIM,)),
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action,)),
+            pixels: PolicyFeature(type=FeatureType.VISUAL, shape=(*self.image_shape(), 3)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(state,)),
+            "environment_state": PolicyFeature(type=FeatureType.ENV, shape=(env_state,)),
+        }
+        self.features_map = {
+            ACTION: ACTION,
+            pixels: f"{OBS_IMAGES}.{self.sim.CAMERA}",
+            "agent_pos": OBS_STATE,
+            "environment_state": OBS_ENV_STATE,
         }
 
     @property
     def package_name(self) -> str:
-        return "pdvla_generate.sim.so101"
+        return self.sim.__name__
 
     @property
     def gym_id(self) -> str:
-        return so101.WRAPPED_ENV_ID
+        return self.sim.WRAPPED_ENV_ID
+
+
+@EnvConfig.register_subclass("so101_pdvla")
+@dataclass
+class SO101PDVLAEnv(_WrappedEnv):
+    """SO-101 pick-and-place with random block and goal, a front camera and an honest success flag."""
+
+    sim: ClassVar[ModuleType] = so101
+    dims: ClassVar[tuple[int, int, int]] = (4, so101.STATE_DIM, so101.ENV_STATE_DIM)
+    task: str | None = "SO101PickPlace-v0"
+    fps: int = 10
+    episode_length: int = so101.MAX_STEPS
+    image_size: int = 64
+
+    def image_shape(self) -> tuple[int, int]:
+        return (self.image_size, self.image_size)
 
     @property
     def gym_kwargs(self) -> dict[str, Any]:
@@ -64,42 +80,20 @@ class SO101PDVLAEnv(EnvConfig):
 
 @EnvConfig.register_subclass("aloha_pdvla")
 @dataclass
-class AlohaPDVLAEnv(EnvConfig):
+class AlohaPDVLAEnv(_WrappedEnv):
     """ALOHA transfer-cube: top camera (resized), 14 joint positions, the cube position, success at reward 4."""
 
+    sim: ClassVar[ModuleType] = aloha
+    dims: ClassVar[tuple[int, int, int]] = (14, 14, 3)
     task: str | None = "AlohaTransferCube-v0"
     fps: int = 50
     episode_length: int = aloha.EPISODE_STEPS
     image_height: int = 96
     image_width: int = 128
-    features: dict[str, PolicyFeature] = field(default_factory=dict)
-    features_map: dict[str, str] = field(
-        default_factory=lambda: {
-            ACTION: ACTION,
-            f"pixels/{aloha.CAMERA}": f"{OBS_IMAGES}.{aloha.CAMERA}",
-            "agent_pos": OBS_STATE,
-            "environment_state": OBS_ENV_STATE,
-        }
-    )
 
-    def __post_init__(self) -> None:
-        self.features = {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(14,)),
-            f"pixels/{aloha.CAMERA}": PolicyFeature(
-                type=FeatureType.VISUAL, shape=(self.image_height, self.image_width, 3)
-            ),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(14,)),
-            "environment_state": PolicyFeature(type=FeatureType.ENV, shape=(3,)),
-        }
-
-    @property
-    def package_name(self) -> str:
-        return "pdvla_generate.sim.aloha"
-
-    @property
-    def gym_id(self) -> str:
-        return aloha.WRAPPED_ENV_ID
+    def image_shape(self) -> tuple[int, int]:
+        return (self.image_height, self.image_width)
 
     @property
     def gym_kwargs(self) -> dict[str, Any]:
-        return {"image_size": (self.image_height, self.image_width), "max_steps": self.episode_length}
+        return {"image_size": self.image_shape(), "max_steps": self.episode_length}

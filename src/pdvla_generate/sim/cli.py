@@ -2,7 +2,7 @@
 
     pdvla sim record --env so101 --episodes 400 --out data/so101_pick_place
     pdvla sim train --dataset data/so101_pick_place --out runs/so101 --steps 3000
-    pdvla sim eval --policy runs/so101/lerobot --env so101 --episodes 50
+    pdvla sim eval --run so101=runs/so101/lerobot --run aloha=runs/aloha/lerobot --episodes 50
     pdvla sim demo          # the shipped checkpoint, a few episodes per setting, prints the table
 
 ``train`` uses the package's accelerate trainer and exports a LeRobot checkpoint
@@ -69,7 +69,7 @@ def record(args: argparse.Namespace) -> None:
 
     env = sim_env(args.env)
     live = env.make(image_size=args.image_size) if args.env == "so101" else None
-    collect = (lambda s: env.collect(s, live)) if live is not None else env.collect
+    collect = (lambda s: env.collect(s, live, noise=args.noise)) if live is not None else env.collect
     seeds = range(args.first_seed, args.first_seed + args.episodes)
     try:
         summary = record_dataset(collect, seeds, args.out, env.repo_id, env.fps, env.robot_type, args.videos)
@@ -85,7 +85,7 @@ def record(args: argparse.Namespace) -> None:
 
 
 def train_policy(
-    dataset_root: str | Path,
+    dataset_roots: str | Path | Sequence[str | Path],
     out_dir: str | Path,
     steps: int,
     chunk_size: int = 5,
@@ -95,13 +95,16 @@ def train_policy(
     vla_overrides: dict[str, Any] | None = None,
     seed: int = 0,
 ) -> Path:
-    """Train the small VLA on a LeRobotDataset and export it as a LeRobot checkpoint; returns its folder."""
+    """Train the small VLA on LeRobotDatasets (same features and task; e.g. clean and DART demonstrations)
+    and export it as a LeRobot checkpoint; returns its folder."""
     from ..vla.configuration_vla import VLAConfig
-    from ..vla.train_vla import train
+    from ..vla.train_vla import VLADataset, train
     from .record import load_lerobot_dataset, samples_from_lerobot
 
-    dataset = load_lerobot_dataset(dataset_root)
-    samples = samples_from_lerobot(dataset, chunk_size)
+    roots = [dataset_roots] if isinstance(dataset_roots, (str, Path)) else list(dataset_roots)
+    datasets = [load_lerobot_dataset(root) for root in roots]
+    dataset = datasets[0]
+    samples = VLADataset([s for d in datasets for s in samples_from_lerobot(d, chunk_size).samples])
     cameras = tuple(k.rsplit(".", 1)[-1] for k in dataset.meta.camera_keys)
     state = samples.states()
     config = VLAConfig(
@@ -165,26 +168,39 @@ def load_policy(path: str | Path) -> Any:
 
 
 def run_eval(
-    policy_path: str | Path, env_name: str, seeds: Sequence[int], out: str | Path, settings: Sequence[Any] | None = None
+    runs: Sequence[tuple[str, str | Path]],
+    seeds: Sequence[int],
+    out: str | Path,
+    settings: Sequence[Any] | None = None,
 ) -> list[dict[str, Any]]:
+    """Evaluate each ``(env, policy folder)`` on the same seeds; one results file for all of them."""
     from .evaluate import default_settings, evaluate, markdown_table, write_results
 
-    policy = load_policy(policy_path)
-    cfg = policy.config
-    chosen = settings or default_settings(cfg.action_dim, cfg.chunk_size * cfg.action_dim + 1, cfg.chunk_size)
-    env = sim_env(env_name)
-    records = evaluate(policy, env.make, env_name, chosen, seeds)
-    write_results(records, out, {"policy": str(policy_path)})
+    records: list[dict[str, Any]] = []
+    for env_name, policy_path in runs:
+        policy = load_policy(policy_path)
+        cfg = policy.config
+        chosen = settings or default_settings(cfg.action_dim, cfg.chunk_size * cfg.action_dim + 1, cfg.chunk_size)
+        found = evaluate(policy, sim_env(env_name).make, env_name, chosen, seeds)
+        records += [{**r, "policy": str(policy_path)} for r in found]
+    write_results(records, out)
     print(markdown_table(records))
-    broken = [r["setting"] for r in records if r["same_actions_as_ar"] is False]
+    broken = [f"{r['env']} {r['setting']}" for r in records if r["same_actions_as_ar"] is False]
     if broken:
         raise SystemExit(f"Jacobi actions differ from AR for {broken}")
     return records
 
 
+def _run_spec(text: str) -> tuple[str, str]:
+    env, sep, path = text.partition("=")
+    if not sep or env not in ENVS:
+        raise argparse.ArgumentTypeError(f"--run takes ENV=CHECKPOINT with ENV in {sorted(ENVS)}, got {text!r}")
+    return env, path
+
+
 def eval_command(args: argparse.Namespace) -> None:
     seeds = range(args.first_seed, args.first_seed + args.episodes)
-    run_eval(args.policy, args.env, seeds, args.out)
+    run_eval(args.run, seeds, args.out)
 
 
 def demo_command(args: argparse.Namespace) -> None:
@@ -194,9 +210,8 @@ def demo_command(args: argparse.Namespace) -> None:
     policy = Path(args.policy)
     if not (policy / "config.json").exists():
         raise SystemExit(f"no checkpoint at {policy}; train one: pdvla sim record ... && pdvla sim train ...")
-    n = 21
-    settings = [Setting("autoregressive", chunk_size=5), Setting("jacobi", n, "random", 5), Setting("jacobi", 4)]
-    run_eval(policy, "so101", range(args.episodes), args.out, settings)
+    settings = [Setting("autoregressive"), Setting("jacobi", None, "random"), Setting("jacobi", None, "warm_start")]
+    run_eval([("so101", policy)], range(args.first_seed, args.first_seed + args.episodes), args.out, settings)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -212,10 +227,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--first-seed", type=int, default=1000, help="evaluation uses seeds from 0: keep them apart")
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--videos", action="store_true", help="encode cameras as AV1 video instead of PNG frames")
+    p.add_argument("--noise", type=float, default=0.0, help="so101: std of noise on the executed motion (DART)")
     p.add_argument("--out", type=Path, required=True)
-    p.set_defaults(run=record)
+    p.set_defaults(run_fn=record)
     p = sub.add_parser("train", help="train the small VLA (accelerate) and export a LeRobot checkpoint")
-    p.add_argument("--dataset", type=Path, required=True)
+    p.add_argument("--dataset", type=Path, action="append", required=True, help="repeatable: train on several")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--chunk-size", type=int, default=5)
@@ -224,15 +240,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--vla-config", default=None, help="JSON of VLAConfig overrides, e.g. '{\"text_layers\": 2}'")
-    p.set_defaults(run=train_command)
-    for name, fn, default_episodes in (("eval", eval_command, 50), ("demo", demo_command, 5)):
-        p = sub.add_parser(name, help="closed-loop AR vs Jacobi" if name == "eval" else demo_command.__doc__)
-        p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT if name == "demo" else None,
-                       required=name == "eval")  # fmt: skip
-        p.add_argument("--env", default="so101", choices=sorted(ENVS))
-        p.add_argument("--episodes", type=int, default=default_episodes)
-        p.add_argument("--first-seed", type=int, default=0)
-        p.add_argument("--out", type=Path, default=Path("benchmarks/results") if name == "eval" else Path("demo_out"))
-        p.set_defaults(run=fn)
+    p.set_defaults(run_fn=train_command)
+    p = sub.add_parser("eval", help="closed-loop AR vs Jacobi: sim_eval.json, .md and plots")
+    p.add_argument("--run", type=_run_spec, action="append", required=True, metavar="ENV=CHECKPOINT",
+                   help="an env and the pdvla LeRobot checkpoint to evaluate in it (repeatable)")  # fmt: skip
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    p.set_defaults(run_fn=eval_command)
+    p = sub.add_parser("demo", help=demo_command.__doc__)
+    p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT)
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("demo_out"))
+    p.set_defaults(run_fn=demo_command)
     args = parser.parse_args(argv)
-    args.run(args)
+    args.run_fn(args)

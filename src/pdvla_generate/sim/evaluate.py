@@ -77,12 +77,17 @@ class EpisodeResult:
     chunks: list[dict[str, Any]]
 
 
-def configure(policy: Any, setting: Setting) -> None:
-    """Point a ``PDVLAPolicy`` at a setting (decoding knobs never change its weights)."""
+def configure(policy: Any, setting: Setting) -> Setting:
+    """Point a ``PDVLAPolicy`` at a setting (decoding knobs never change its weights); returns the
+    setting with its defaults filled in (horizon: the whole chunk, chunk size: the model's)."""
     cfg = policy.config
+    n_tokens = cfg.chunk_size * cfg.action_dim + 1
+    jacobi = setting.decoding == "jacobi"
     cfg.decoding, cfg.horizon, cfg.init = setting.decoding, setting.horizon, setting.init
     cfg.n_action_steps = setting.chunk_size or cfg.chunk_size
     policy.reset()
+    horizon = (setting.horizon or n_tokens) if jacobi else None
+    return Setting(setting.decoding, horizon, setting.init if jacobi else "random", cfg.n_action_steps)
 
 
 def _batch(obs: dict[str, Any], task: str) -> dict[str, Any]:
@@ -161,8 +166,8 @@ def evaluate(
     references: dict[int | None, list[EpisodeResult]] = {}
     records = []
     try:
-        for setting in settings:
-            configure(policy, setting)
+        for requested in settings:
+            setting = configure(policy, requested)
             bar = tqdm(seeds, desc=setting.label, disable=not progress)
             results = []
             for seed in bar:

@@ -31,7 +31,10 @@ class VLAConfig:
     space) map onto the top ``n_bins`` token ids, as in OpenVLA. ``zero_bin`` decodes the bin that
     contains the *raw* action 0 to exactly 0.0 per dimension (environments that only hold position
     for an exact zero). The state (``state_dim`` values, normalised to [-1, 1]) is cut into
-    ``state_bins`` bins and written as numbers in the prompt, like pi0-FAST. ``num_images`` cameras
+    ``state_bins`` bins and written as numbers in the prompt, like pi0-FAST. ``ordinal_embeddings``
+    initialises the embeddings of those numbers and of the action bins (and the action rows of the
+    LM head) with a smooth code of the bin's value, so neighbouring bins start out alike and a small
+    model generalises across bins instead of learning each one from scratch. ``num_images`` cameras
     (the paper: static + gripper) are named by ``camera_names`` for dict inputs. ``vocab_size`` is
     filled in from the tokenizer when the policy is built.
     """
@@ -63,6 +66,7 @@ class VLAConfig:
     vision_heads: int = 4
     max_position_embeddings: int = 512
     initializer_range: float = 0.02
+    ordinal_embeddings: bool = True
     seed: int = 0
     vocab_size: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)

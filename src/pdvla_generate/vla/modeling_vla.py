@@ -11,6 +11,8 @@ asked, is decoded again under the action grammar (see ``predict_action_chunks``)
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -63,6 +65,30 @@ def vla_generation_config(config: VLAConfig, ids: VLATokenIds) -> GenerationConf
     )
 
 
+def ordinal_code(n: int, dim: int, std: float) -> torch.Tensor:
+    """``[n, dim]`` rows that vary smoothly with the row index: sines and cosines of the value
+    ``i / (n - 1)`` at geometrically spaced frequencies (0.25 to n / 4 cycles over the range),
+    scaled to an element standard deviation of ``std``."""
+    value = torch.linspace(0.0, 1.0, n, dtype=torch.float64)[:, None]
+    freqs = torch.logspace(math.log10(0.25), math.log10(max(n / 4, 0.5)), (dim + 1) // 2, dtype=torch.float64)
+    angles = 2 * math.pi * value * freqs[None]
+    code = torch.cat([torch.sin(angles), torch.cos(angles)], dim=1)[:, :dim]
+    return (code * std * math.sqrt(2.0)).float()
+
+
+def _ordinal_init(model: LlavaForConditionalGeneration, config: VLAConfig, ids: VLATokenIds) -> None:
+    """Smooth codes for the state numbers' and action bins' embeddings and the action rows of the LM head."""
+    embed = model.get_input_embeddings().weight
+    head = model.get_output_embeddings().weight
+    std = config.initializer_range
+    first_number = max(dataclasses.astuple(ids)) + 1  # build_vla_tokenizer puts "0", "1", ... right after
+    first_action = config.vocab_size - config.n_bins
+    with torch.no_grad():
+        embed[first_number : first_number + config.state_bins] = ordinal_code(config.state_bins, embed.shape[1], std)
+        embed[first_action:] = ordinal_code(config.n_bins, embed.shape[1], std)
+        head[first_action:] = ordinal_code(config.n_bins, head.shape[1], std)
+
+
 def build_small_vla(config: VLAConfig, ids: VLATokenIds | None = None) -> LlavaForConditionalGeneration:
     """A randomly initialised LLaVA (CLIP vision tower + Llama) sized by ``config``, in eval mode.
 
@@ -109,6 +135,8 @@ def build_small_vla(config: VLAConfig, ids: VLATokenIds | None = None) -> LlavaF
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         model = LlavaForConditionalGeneration(llava)
+    if config.ordinal_embeddings:
+        _ordinal_init(model, config, ids)
     model.generation_config = vla_generation_config(config, ids)
     return model.eval()
 
@@ -287,7 +315,10 @@ class VLAPolicy:
         parsed = parse_chunks(ids, self.action_tokenizer, self.chunk_format, strict=False, pad_token_id=self.ids.pad)
         actions = self.normalizer.unnormalize(parsed.actions)
         if self._zero_ids is not None:
-            body = ids[:, : self.chunk_format.n_action_tokens].reshape(actions.shape)
+            n = self.chunk_format.n_action_tokens
+            body = np.full((ids.shape[0], n), -1, dtype=np.int64)  # a malformed row may be short
+            body[:, : min(n, ids.shape[1])] = ids[:, :n]
+            body = body.reshape(actions.shape)
             actions = np.where(parsed.valid[:, None, None] & (body == self._zero_ids), 0.0, actions)
         return actions, parsed.valid, parsed.errors
 
