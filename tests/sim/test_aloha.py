@@ -75,3 +75,29 @@ def test_start_poses_match_the_robot():
     for side, start in (("left", START_LEFT), ("right", START_RIGHT)):
         np.testing.assert_allclose(physics.named.data.xpos[f"vx300s_{side}/gripper_link"], start[:3], atol=1e-5)
         np.testing.assert_allclose(physics.named.data.xquat[f"vx300s_{side}/gripper_link"], start[3:], atol=1e-5)
+
+
+def test_wrapper_reports_state_cube_and_renders_on_request():
+    from pdvla_generate.sim.aloha import make_aloha_env
+
+    env = make_aloha_env((48, 64), max_steps=5)
+    try:
+        obs, info = env.reset(seed=1)
+        assert obs["pixels"]["top"].shape == (48, 64, 3) and obs["pixels"]["top"].std() > 10
+        np.testing.assert_allclose(obs["environment_state"], cube_pose(1)[:3], atol=1e-6)
+        assert obs["agent_pos"].shape == (14,) and info["is_success"] is False
+        obs, _, _, _, info = env.step(np.asarray(obs["agent_pos"], np.float32), render=False)
+        assert "pixels" not in obs and info["is_success"] is False
+        assert env.task_description == TASK
+    finally:
+        env.close()
+
+
+def test_zero_policy_scores_zero_through_lerobot_eval():
+    from lerobot.envs.factory import make_env
+    from sim_helpers import zero_policy_success
+
+    from pdvla_generate.lerobot import AlohaPDVLAEnv
+
+    envs = make_env(AlohaPDVLAEnv(episode_length=6, image_height=48, image_width=64), n_envs=1)
+    assert zero_policy_success(envs["aloha_pdvla"][0], action_dim=14) == 0.0

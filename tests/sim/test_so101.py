@@ -3,14 +3,10 @@
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
-from lerobot.configs.types import PolicyFeature
-from lerobot.envs.factory import make_env, make_env_pre_post_processors
-from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.scripts.lerobot_eval import eval_policy
+from lerobot.envs.factory import make_env
+from sim_helpers import zero_policy_success
 
-from pdvla_generate.lerobot import PDVLAConfig, SO101PDVLAEnv
-from pdvla_generate.lerobot.processor_pdvla import make_pdvla_pre_post_processors
+from pdvla_generate.lerobot import SO101PDVLAEnv
 from pdvla_generate.sim.episodes import ACTION, ENV_STATE, STATE
 from pdvla_generate.sim.so101 import CAMERA, ENV_ID, TASK, collect_so101_episode, make_so101_env
 
@@ -52,46 +48,9 @@ def test_observation_has_camera_and_state_and_is_success():
         env.close()
 
 
-class ZeroPolicy(PreTrainedPolicy):
-    """Sends the all-zeros action: the arm never moves, so no episode can succeed."""
-
-    config_class = PDVLAConfig
-    name = "zero"
-
-    def __init__(self) -> None:
-        super().__init__(PDVLAConfig(output_features={ACTION: PolicyFeature(type=None, shape=(4,))}))
-        self.anchor = torch.nn.Parameter(torch.zeros(1))
-
-    def get_optim_params(self):
-        return self.parameters()
-
-    def reset(self):
-        pass
-
-    def forward(self, batch):
-        raise NotImplementedError
-
-    def predict_action_chunk(self, batch, **kwargs):
-        raise NotImplementedError
-
-    def select_action(self, batch, **kwargs):
-        return torch.zeros(len(batch["observation.state"]), 4)
-
-
-def _zero_policy_success(vec: gym.vector.VectorEnv) -> float:
-    policy = ZeroPolicy()
-    env_pipelines = make_env_pre_post_processors(SO101PDVLAEnv(), policy.config)
-    pipelines = (*env_pipelines, *make_pdvla_pre_post_processors(policy.config))
-    try:
-        info = eval_policy(vec, policy, *pipelines, n_episodes=2, start_seed=0)
-    finally:
-        vec.close()
-    return info["aggregated"]["pc_success"]
-
-
 def test_zero_policy_scores_zero_through_lerobot_eval():
     envs = make_env(SO101PDVLAEnv(episode_length=8, image_size=32), n_envs=1)
-    assert _zero_policy_success(envs["so101_pdvla"][0]) == 0.0
+    assert zero_policy_success(envs["so101_pdvla"][0]) == 0.0
 
 
 def test_stock_so101_env_counts_a_zero_policy_as_success():
@@ -106,4 +65,4 @@ def test_stock_so101_env_counts_a_zero_policy_as_success():
         return gym.make(ENV_ID, random_block_position=True, action_scale=0.025, max_episode_steps=8)
 
     vec = gym.vector.SyncVectorEnv([stock], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)  # as LeRobot makes it
-    assert _zero_policy_success(vec) == 100.0
+    assert zero_policy_success(vec) == 100.0

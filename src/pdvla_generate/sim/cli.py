@@ -151,7 +151,7 @@ def train_command(args: argparse.Namespace) -> None:
         args.dataset, args.out, args.steps, args.chunk_size, args.batch_size, args.lr, args.weight_decay, overrides,
         args.seed,
     )  # fmt: skip
-    print(f"LeRobot checkpoint: {folder}  (lerobot-eval --policy.path={folder} --env.type=so101_pdvla)")
+    print(f"LeRobot checkpoint: {folder}  (lerobot-eval --policy.path={folder} --env.type=<so101|aloha>_pdvla)")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -172,8 +172,10 @@ def run_eval(
     seeds: Sequence[int],
     out: str | Path,
     settings: Sequence[Any] | None = None,
+    append: bool = False,
 ) -> list[dict[str, Any]]:
-    """Evaluate each ``(env, policy folder)`` on the same seeds; one results file for all of them."""
+    """Evaluate each ``(env, policy folder)`` on the same seeds; one results file for all of them
+    (``append``: keep the runs already in ``out/sim_eval.json`` and add these)."""
     from .evaluate import default_settings, evaluate, markdown_table, write_results
 
     records: list[dict[str, Any]] = []
@@ -183,7 +185,9 @@ def run_eval(
         chosen = settings or default_settings(cfg.action_dim, cfg.chunk_size * cfg.action_dim + 1, cfg.chunk_size)
         found = evaluate(policy, sim_env(env_name).make, env_name, chosen, seeds)
         records += [{**r, "policy": str(policy_path)} for r in found]
-    write_results(records, out)
+    previous = Path(out) / "sim_eval.json"
+    kept = json.loads(previous.read_text())["runs"] if append and previous.exists() else []
+    write_results([*kept, *records], out)
     print(markdown_table(records))
     broken = [f"{r['env']} {r['setting']}" for r in records if r["same_actions_as_ar"] is False]
     if broken:
@@ -200,7 +204,7 @@ def _run_spec(text: str) -> tuple[str, str]:
 
 def eval_command(args: argparse.Namespace) -> None:
     seeds = range(args.first_seed, args.first_seed + args.episodes)
-    run_eval(args.run, seeds, args.out)
+    run_eval(args.run, seeds, args.out, append=args.append)
 
 
 def demo_command(args: argparse.Namespace) -> None:
@@ -247,6 +251,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    p.add_argument("--append", action="store_true", help="add to the runs already in OUT/sim_eval.json")
     p.set_defaults(run_fn=eval_command)
     p = sub.add_parser("demo", help=demo_command.__doc__)
     p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT)
