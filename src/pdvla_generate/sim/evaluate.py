@@ -93,7 +93,7 @@ def configure(policy: Any, setting: Setting) -> Setting:
 def _batch(obs: dict[str, Any], task: str) -> dict[str, Any]:
     from lerobot.envs.utils import preprocess_observation
 
-    batch = preprocess_observation({k: v for k, v in obs.items()})
+    batch = preprocess_observation(obs)
     batch["task"] = [task]
     return batch
 

@@ -9,6 +9,7 @@ half-written one.
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,8 +64,6 @@ def record_dataset(
     ``root`` is replaced only when the whole dataset has been written; ``pdvla_record.json`` beside
     LeRobot's metadata says which seeds failed.
     """
-    import time
-
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     start = time.perf_counter()
