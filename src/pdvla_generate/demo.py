@@ -11,7 +11,8 @@ from collections.abc import Sequence
 
 import torch
 
-from .bench import Setting, machine_info, markdown_table, run_benchmark
+from .bench.generic import Setting, markdown_table, run_benchmark
+from .bench.machine import machine_info
 from .tiny import build_tiny_model, constant_logits_model, tiny_inputs
 
 

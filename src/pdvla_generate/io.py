@@ -12,7 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_directory", "atomic_write_json", "atomic_write_text", "replace_directory"]
+__all__ = ["atomic_directory", "atomic_save_figure", "atomic_write_json", "atomic_write_text", "replace_directory"]
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
@@ -63,3 +63,19 @@ def atomic_directory(target: str | os.PathLike[str]) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def atomic_save_figure(fig: Any, path: str | os.PathLike) -> Path:
+    """Save a matplotlib figure beside ``path`` and rename it into place; the figure is closed."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        tmp.unlink(missing_ok=True)
+    return path

@@ -20,8 +20,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ..bench import machine_info
-from ..io import atomic_write_json, atomic_write_text
+from ..bench.machine import machine_info
+from ..io import atomic_save_figure, atomic_write_json, atomic_write_text
 
 __all__ = [
     "EpisodeResult",
@@ -212,7 +212,7 @@ def plot_results(records: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]
     ax2.set_xticks(x, labels, rotation=30, ha="right", fontsize=8)
     fig.tight_layout()
     paths = [out_dir / "sim_eval_success_hz.png", out_dir / "sim_eval_speed.png"]
-    _save_figure(fig, paths[0])
+    atomic_save_figure(fig, paths[0])
     fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(records)), 4))
     avg = np.array([r["tokens_per_s"] for r in records])
     low = avg - np.array([r["tokens_per_s_min"] for r in records])
@@ -221,17 +221,8 @@ def plot_results(records: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]
     ax.set_xticks(x, labels, rotation=30, ha="right", fontsize=8)
     ax.set_ylabel("decoding speed (tokens/s): min / avg / max")
     fig.tight_layout()
-    _save_figure(fig, paths[1])
+    atomic_save_figure(fig, paths[1])
     return paths
-
-
-def _save_figure(fig: Any, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
 
 
 def write_results(records: Sequence[dict[str, Any]], out_dir: str | Path, extra: dict[str, Any] | None = None) -> Path:

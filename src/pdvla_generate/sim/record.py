@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,7 +21,14 @@ from tqdm.auto import tqdm
 from ..io import atomic_directory
 from .episodes import ACTION, ENV_STATE, IMAGE_PREFIX, STATE, Episode
 
-__all__ = ["RecordSummary", "dataset_features", "load_lerobot_dataset", "record_dataset", "samples_from_lerobot"]
+__all__ = [
+    "RecordSummary",
+    "dataset_features",
+    "lerobot_frames",
+    "load_lerobot_dataset",
+    "record_dataset",
+    "samples_from_lerobot",
+]
 
 SUMMARY_NAME = "pdvla_record.json"
 
@@ -117,17 +124,22 @@ def _to_numpy(value: Any) -> np.ndarray:
     return value.numpy() if hasattr(value, "numpy") else np.asarray(value)
 
 
-def samples_from_lerobot(
+def lerobot_frames(
     dataset: Any,
     chunk_size: int,
     state_keys: Sequence[str] = (STATE, ENV_STATE),
     camera_keys: Sequence[str] | None = None,
     episodes: Sequence[int] | None = None,
-) -> Any:
-    """A ``VLADataset`` from a LeRobotDataset: per frame its images, task, concatenated state and the
-    chunk of the next ``chunk_size`` actions of the same episode (padded with its last action)."""
-    from ..vla.train_vla import VLADataset, VLASample, chunk_actions
+    every: int = 1,
+    per_episode: int | None = None,
+) -> Iterator[tuple[int, int, Any]]:
+    """``(episode, frame, VLASample)`` for every ``every``-th frame of each episode (at most
+    ``per_episode`` of them): its images, task, concatenated state and the chunk of the next
+    ``chunk_size`` actions of the same episode (padded with its last action)."""
+    from ..vla.train_vla import VLASample, chunk_actions
 
+    if every < 1:
+        raise ValueError(f"every must be >= 1 (keep every k-th frame), got {every}")
     table = dataset.hf_dataset.with_format(None)
     cameras = list(camera_keys if camera_keys is not None else dataset.meta.camera_keys)
     keys = [k for k in state_keys if k in dataset.meta.features]
@@ -137,16 +149,29 @@ def samples_from_lerobot(
     actions = np.asarray(table[ACTION], dtype=np.float64)
     states = np.concatenate([np.asarray(table[k], dtype=np.float64) for k in keys], axis=1) if keys else None
     wanted = np.unique(episode_index) if episodes is None else np.asarray(episodes)
-    samples = []
     for ep in wanted:
         rows = np.flatnonzero(episode_index == ep)
         chunks = chunk_actions(actions[rows], chunk_size)
-        for i, row in enumerate(rows):
+        for frame in list(range(0, len(rows), every))[:per_episode]:
+            row = rows[frame]
             item = dataset[int(row)] if cameras else None
             images = [_image_hwc(item[c]) for c in cameras] if cameras else []
             state = None if states is None else states[row]
-            samples.append(VLASample(images, tasks[int(task_index[row])], state, chunks[i]))
-    return VLADataset(samples)
+            yield int(ep), frame, VLASample(images, tasks[int(task_index[row])], state, chunks[frame])
+
+
+def samples_from_lerobot(
+    dataset: Any,
+    chunk_size: int,
+    state_keys: Sequence[str] = (STATE, ENV_STATE),
+    camera_keys: Sequence[str] | None = None,
+    episodes: Sequence[int] | None = None,
+) -> Any:
+    """A ``VLADataset`` of every frame of a LeRobotDataset (see :func:`lerobot_frames`)."""
+    from ..vla.train_vla import VLADataset
+
+    frames = lerobot_frames(dataset, chunk_size, state_keys, camera_keys, episodes)
+    return VLADataset([sample for _, _, sample in frames])
 
 
 def _image_hwc(value: Any) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""AR against Jacobi on one model and one set of prompts, measured side by side in the same run.
+"""``pdvla bench model``: AR against Jacobi on any causal LM (or a tiny built-in one) and synthetic prompts.
 
 Speed on a shared CPU is noisy, so every setting runs on the same prompts interleaved with AR,
 and the report gives medians and ratios to AR rather than absolute claims.
@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
-import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,10 +16,11 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
-from .api import enable
-from .io import atomic_write_json, atomic_write_text
+from ..api import enable
+from ..io import atomic_write_json, atomic_write_text
+from .machine import machine_info, timed
 
-__all__ = ["Setting", "machine_info", "run_benchmark", "markdown_table", "main"]
+__all__ = ["Setting", "run_benchmark", "markdown_table", "main"]
 
 
 @dataclass(frozen=True)
@@ -45,43 +44,12 @@ class Measurements:
     sequences: list[torch.Tensor] = field(default_factory=list)
 
 
-def machine_info() -> dict[str, Any]:
-    """Which machine the numbers come from."""
-    info = {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "cpu_count": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "device": "cpu",
-    }
-    try:
-        import transformers
-
-        info["transformers"] = transformers.__version__
-    except ImportError:  # pragma: no cover - transformers is a core dependency
-        pass
-    if torch.cuda.is_available():
-        info["device"] = torch.cuda.get_device_name(0)
-    return info
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def _one_call(model: Any, prompt: dict, setting: Setting, max_new_tokens: int, gen_kwargs: dict, seed: int) -> tuple:
-    device = model.device
     kwargs = dict(max_new_tokens=max_new_tokens, do_sample=False, return_dict_in_generate=True, **gen_kwargs)
     if setting.method == "jacobi":
         kwargs.update(decoding="jacobi", horizon=setting.horizon, init=setting.init, seed=seed)
-    _sync(device)
-    start = time.perf_counter()
-    out = model.generate(**prompt, **kwargs)
-    _sync(device)
-    return out, (time.perf_counter() - start) * 1000.0
+    out, seconds = timed(lambda: model.generate(**prompt, **kwargs), model.device)
+    return out, seconds * 1000.0
 
 
 def run_benchmark(
@@ -172,7 +140,7 @@ def markdown_table(rows: list[dict]) -> str:
 
 def _load_model(spec: str, dtype: torch.dtype) -> Any:
     if spec.startswith("tiny:"):
-        from .tiny import build_tiny_model
+        from ..tiny import build_tiny_model
 
         return build_tiny_model(spec.split(":", 1)[1], dtype=dtype)
     if not os.path.isdir(spec):
@@ -183,13 +151,13 @@ def _load_model(spec: str, dtype: torch.dtype) -> Any:
 
 
 def _prompts(model: Any, n: int, prompt_len: int, seed: int) -> list[dict]:
-    from .tiny import tiny_inputs
+    from ..tiny import tiny_inputs
 
     return [tiny_inputs(model, prompt_len=prompt_len, seed=seed + i) for i in range(n)]
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="pdvla bench", description=__doc__)
+    p = argparse.ArgumentParser(prog="pdvla bench model", description=__doc__)
     p.add_argument("--model", default="tiny:llama", help="local model folder or tiny:<arch> (default tiny:llama)")
     p.add_argument("--horizons", default="7,16,37", help="comma-separated Jacobi block sizes")
     p.add_argument("--inits", default="random,pad,repeat", help="comma-separated initial guesses")

@@ -1,0 +1,139 @@
+"""The decoders a user could pick instead of (or as) PD-VLA, each one small class behind one call.
+
+Every decoder runs through the same ``model.generate``; a decoder only says which keyword
+arguments select it (``kwargs(context)``), so the benchmark loop, its timing and its checks exist
+once. ``context`` carries what a decoder may use besides the prompt: the action token ids and,
+for a warm start, the tokens of the policy's previous chunk.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import torch
+
+__all__ = ["Context", "Decoder", "Greedy", "Jacobi", "PromptLookup", "Assisted", "JACOBI_INITS"]
+
+JACOBI_INITS = ("random", "pad", "repeat", "warm_start")
+
+
+@dataclass
+class Context:
+    """Per-observation inputs beside the prompt."""
+
+    action_token_ids: torch.LongTensor
+    warm_start: torch.LongTensor | None = None  # guesses [1, m * D + 1] from the previous chunk
+    seed: int = 0
+
+
+class Decoder(Protocol):
+    method: str
+    horizon: int | None
+    init: str
+
+    @property
+    def label(self) -> str: ...
+
+    def kwargs(self, context: Context) -> dict[str, Any]: ...
+
+    def draft_model(self) -> Any: ...
+
+
+@dataclass(frozen=True)
+class Greedy:
+    """transformers' own greedy loop: one token per forward pass (the reference)."""
+
+    method: str = field(default="autoregressive", init=False)
+    horizon: int | None = field(default=None, init=False)
+    init: str = field(default="-", init=False)
+
+    @property
+    def label(self) -> str:
+        return "AR"
+
+    def kwargs(self, context: Context) -> dict[str, Any]:
+        return {}
+
+    def draft_model(self) -> Any:
+        return None
+
+
+@dataclass(frozen=True)
+class Jacobi:
+    """PD-VLA: blocks of ``horizon`` tokens solved by fixed-point iteration from the initial guess ``init``.
+
+    ``warm_start`` guesses the previous chunk shifted by the executed steps; where there is no
+    previous chunk (an episode's first call) it falls back to random action tokens, as the policy does.
+    """
+
+    horizon: int
+    init: str = "random"
+    method: str = field(default="jacobi", init=False)
+
+    def __post_init__(self) -> None:
+        if self.init not in JACOBI_INITS:
+            raise ValueError(f"unknown Jacobi init {self.init!r}: use one of {JACOBI_INITS}")
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+
+    @property
+    def label(self) -> str:
+        return f"Jacobi n={self.horizon} {self.init}"
+
+    def kwargs(self, context: Context) -> dict[str, Any]:
+        init: Any = self.init
+        if self.init == "warm_start":
+            init = context.warm_start if context.warm_start is not None else "random"
+        return {
+            "decoding": "jacobi",
+            "horizon": self.horizon,
+            "init": init,
+            "init_token_ids": context.action_token_ids,
+            "seed": context.seed,
+        }
+
+    def draft_model(self) -> Any:
+        return None
+
+
+@dataclass(frozen=True)
+class PromptLookup:
+    """transformers' prompt-lookup decoding: drafts copied from earlier n-grams of the sequence."""
+
+    num_tokens: int = 10
+    max_ngram: int = 2
+    method: str = field(default="prompt_lookup", init=False)
+    horizon: int | None = field(default=None, init=False)
+    init: str = field(default="-", init=False)
+
+    @property
+    def label(self) -> str:
+        return f"prompt lookup k={self.num_tokens} ngram<={self.max_ngram}"
+
+    def kwargs(self, context: Context) -> dict[str, Any]:
+        return {"prompt_lookup_num_tokens": self.num_tokens, "max_matching_ngram_size": self.max_ngram}
+
+    def draft_model(self) -> Any:
+        return None
+
+
+@dataclass(frozen=True)
+class Assisted:
+    """transformers' assisted generation: a smaller draft model proposes, the target verifies."""
+
+    draft: Any = field(compare=False, repr=False)
+    name: str = "draft"
+    method: str = field(default="assisted", init=False)
+    horizon: int | None = field(default=None, init=False)
+    init: str = field(default="-", init=False)
+
+    @property
+    def label(self) -> str:
+        return f"assisted ({self.name})"
+
+    def kwargs(self, context: Context) -> dict[str, Any]:
+        return {"assistant_model": self.draft}
+
+    def draft_model(self) -> Any:
+        return self.draft

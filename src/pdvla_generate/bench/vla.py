@@ -1,0 +1,411 @@
+"""``pdvla bench``: decoding speed of the trained VLA on observations replayed from a recorded dataset.
+
+Every decoder (transformers' greedy loop, Jacobi for each horizon and initial guess, transformers'
+prompt-lookup decoding, transformers' assisted generation with a smaller draft VLA) decodes the
+same observations, interleaved so that drifts in machine load hit all of them alike. Each chunk is
+timed from the prompt to the parsed actions (prefill + decoding + detokenising, the policy's
+compute); the report gives per-decoder medians, ratios to AR and whether the tokens equal AR's on
+every observation. The warm start uses the previous chunk of the same episode, shifted by the
+steps a policy executes between calls (``--executed``, default the whole chunk).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from ..io import atomic_write_json, atomic_write_text
+from ..vla.modeling_vla import VLAPolicy, _ForwardClock, warm_start_ids
+from .machine import machine_info, timed
+from .methods import Assisted, Context, Decoder, Greedy, Jacobi, PromptLookup
+from .scaling import window_sizes
+
+__all__ = ["Observation", "Trial", "load_policy", "replay_observations", "run", "summarise", "main"]
+
+REPO_ROOT = Path(__file__).resolve().parents[3]
+SHIPPED = REPO_ROOT / "checkpoints" / "so101_pdvla"
+SHIPPED_DRAFT = REPO_ROOT / "checkpoints" / "so101_pdvla_draft"
+POLICY_NAME = "pdvla_small_vla"
+
+
+@dataclass
+class Observation:
+    episode: int
+    frame: int
+    images: list[Any]
+    instruction: str
+    state: np.ndarray | None
+
+
+@dataclass
+class Trial:
+    tokens: list[int]
+    seconds: float
+    target_passes: int  # target-model forward calls after the one that reads the prompt
+    draft_passes: int
+    iterations: list[int]
+    fixed_tokens: int | None
+    windows: list[int]  # tokens fed per target pass (Jacobi), for the scaling projection
+    valid: bool
+
+
+@dataclass
+class Results:
+    decoders: list[Decoder]
+    trials: dict[str, list[Trial]] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------------------------------
+# inputs
+# --------------------------------------------------------------------------------------------------
+
+
+def load_policy(path: str | Path) -> tuple[VLAPolicy, list[str], list[str]]:
+    """A ``VLAPolicy`` with the dataset keys it reads: from its own folder or from a LeRobot checkpoint."""
+    path = Path(path)
+    if (path / "vla_config.json").exists():
+        from ..sim.episodes import ENV_STATE, IMAGE_PREFIX, STATE
+
+        policy = VLAPolicy.from_pretrained(path)
+        cameras = [IMAGE_PREFIX + name for name in policy.config.camera_names]
+        return policy, [STATE, ENV_STATE] if policy.config.state_dim else [], cameras
+    if (path / "config.json").exists():
+        try:
+            from ..lerobot.modeling_pdvla import PDVLAPolicy
+        except ImportError as err:
+            raise SystemExit(
+                f"{path} is a LeRobot checkpoint, which needs lerobot to load ({err}); "
+                "run `bash scripts/sim_venv.sh` and use .venv-sim/bin/pdvla, or pass a VLAPolicy folder"
+            ) from err
+        wrapped = PDVLAPolicy.from_pretrained(str(path))
+        return wrapped.vla, list(wrapped.config.state_keys), list(wrapped.config.camera_keys)
+    raise SystemExit(f"{path}: no vla_config.json (VLAPolicy folder) or config.json (LeRobot checkpoint) in it")
+
+
+def replay_observations(
+    dataset_root: str | Path,
+    chunk_size: int,
+    state_keys: Sequence[str],
+    camera_keys: Sequence[str],
+    episodes: int,
+    per_episode: int,
+    every: int,
+) -> list[Observation]:
+    """Every ``every``-th frame (a policy's query times) of the first episodes of a LeRobotDataset."""
+    try:
+        from ..sim.record import lerobot_frames, load_lerobot_dataset
+    except ImportError as err:  # pragma: no cover - the sim extra is missing
+        raise SystemExit(f"replaying a LeRobotDataset needs lerobot ({err}); use .venv-sim/bin/pdvla") from err
+    try:
+        dataset = load_lerobot_dataset(dataset_root)
+    except FileNotFoundError as err:
+        raise SystemExit(
+            f"--dataset: {err}. Record one with `pdvla sim record --env so101 --episodes 8 --first-seed 5000 "
+            f"--out {dataset_root}`"
+        ) from err
+    missing = [k for k in [*state_keys, *camera_keys] if k not in dataset.meta.features]
+    if missing:
+        raise SystemExit(f"--dataset {dataset_root} lacks the features the policy reads: {missing}")
+    chosen = sorted({int(e) for e in dataset.hf_dataset.with_format(None)["episode_index"]})[:episodes]
+    frames = lerobot_frames(dataset, chunk_size, state_keys, camera_keys, chosen, every, per_episode)
+    return [Observation(ep, frame, s.images, s.instruction, s.state) for ep, frame, s in frames]
+
+
+def check_draft(policy: VLAPolicy, draft: VLAPolicy) -> None:
+    """Assisted generation needs the draft to read the same prompt and speak the same vocabulary."""
+    if draft.tokenizer.get_vocab() != policy.tokenizer.get_vocab():
+        raise SystemExit("the draft VLA has another vocabulary: train it on the same dataset (same tasks)")
+    for name in ("image_size", "patch_size", "num_images", "state_bins", "chunk_size", "action_dim"):
+        if getattr(draft.config, name) != getattr(policy.config, name):
+            raise SystemExit(
+                f"the draft VLA's {name} ({getattr(draft.config, name)}) differs from the target's "
+                f"({getattr(policy.config, name)}): its prompts would not line up"
+            )
+
+
+def warm_start_guess(policy: VLAPolicy, previous: list[int], executed: int) -> torch.LongTensor | None:
+    """The previous chunk's tokens shifted by ``executed`` steps (its last action repeated), or None."""
+    fmt = policy.chunk_format
+    if len(previous) < fmt.n_action_tokens:
+        return None
+    body = np.asarray(previous[: fmt.n_action_tokens], dtype=np.int64).reshape(1, fmt.chunk_size, fmt.action_dim)
+    tail = body[:, executed:] if executed < fmt.chunk_size else body[:, -1:]
+    if not policy.action_tokenizer.is_action_id(tail).all():
+        return None
+    return torch.as_tensor(warm_start_ids(tail, fmt.chunk_size, fmt.end_token_id), dtype=torch.long)
+
+
+# --------------------------------------------------------------------------------------------------
+# measuring
+# --------------------------------------------------------------------------------------------------
+
+
+def run_trial(policy: VLAPolicy, inputs: dict[str, torch.Tensor], decoder: Decoder, context: Context) -> Trial:
+    """One chunk: generate with the decoder's keywords, then parse the actions; the clock covers both."""
+    prompt_length = inputs["input_ids"].shape[1]
+    n_tokens = policy.chunk_format.n_action_tokens + 1
+    kwargs = dict(max_new_tokens=n_tokens, do_sample=False, return_dict_in_generate=True, **decoder.kwargs(context))
+    draft = decoder.draft_model()
+
+    def chunk() -> tuple[Any, np.ndarray]:
+        out = policy.model.generate(**inputs, **kwargs)
+        new = out.sequences[:, prompt_length:].cpu().numpy()
+        return out, policy.decode_tokens(new)[1]
+
+    with torch.no_grad(), _ForwardClock(policy.model) as target:
+        if draft is not None:
+            with _ForwardClock(draft) as drafted:
+                (out, valid), seconds = timed(chunk, policy.device)
+            draft_passes = drafted.calls
+        else:
+            (out, valid), seconds = timed(chunk, policy.device)
+            draft_passes = 0
+    tokens = out.sequences[0, prompt_length:].tolist()
+    stats = getattr(out, "jacobi", None)
+    passes = target.calls - 1
+    return Trial(
+        tokens=tokens,
+        seconds=seconds,
+        target_passes=passes,
+        draft_passes=draft_passes,
+        iterations=list(stats.iterations) if stats else [passes],
+        fixed_tokens=stats.fixed_tokens if stats else None,
+        windows=window_sizes(stats.accepted_per_iteration, stats.horizon, len(tokens)) if stats else [1] * passes,
+        valid=bool(valid.all()),
+    )
+
+
+def run(
+    policy: VLAPolicy,
+    observations: Sequence[Observation],
+    decoders: Sequence[Decoder],
+    repeats: int = 3,
+    executed: int | None = None,
+    warmup: int = 1,
+    progress: bool = True,
+) -> Results:
+    """Every decoder on every observation, ``repeats`` times, interleaved; AR runs first on each."""
+    decoders = [Greedy(), *[d for d in decoders if d.method != "autoregressive"]]
+    executed = policy.config.chunk_size if executed is None else executed
+    results = Results(decoders, {d.label: [] for d in decoders})
+    action_ids = torch.as_tensor(policy.action_tokenizer.action_token_ids)
+    previous: tuple[int, list[int]] | None = None
+    device, dtype = policy.device, next(policy.model.parameters()).dtype
+    with tqdm(total=len(observations) * repeats * len(decoders), desc="bench", disable=not progress) as bar:
+        for index, obs in enumerate(observations):
+            batch = policy.processor([obs.images], [obs.instruction], None if obs.state is None else obs.state[None])
+            inputs = {k: batch[k].to(device) for k in ("input_ids", "attention_mask")}
+            inputs["pixel_values"] = batch["pixel_values"].to(device=device, dtype=dtype)
+            warm = warm_start_guess(policy, previous[1], executed) if previous and previous[0] == obs.episode else None
+            context = Context(action_ids, warm, seed=index)
+            if index < warmup:
+                for decoder in decoders:
+                    run_trial(policy, inputs, decoder, context)
+            for _ in range(repeats):
+                for decoder in decoders:
+                    results.trials[decoder.label].append(run_trial(policy, inputs, decoder, context))
+                    bar.update()
+            previous = (obs.episode, results.trials["AR"][-1].tokens)
+    return results
+
+
+# --------------------------------------------------------------------------------------------------
+# reporting
+# --------------------------------------------------------------------------------------------------
+
+
+def _spread(values: Sequence[float]) -> dict[str, float]:
+    return {
+        "min": min(values),
+        "mean": statistics.mean(values),
+        "median": statistics.median(values),
+        "max": max(values),
+    }
+
+
+def _options(decoder: Decoder) -> str:
+    if isinstance(decoder, PromptLookup):
+        return f"num_tokens={decoder.num_tokens},max_ngram={decoder.max_ngram}"
+    if isinstance(decoder, Assisted):
+        return f"draft={decoder.name}"
+    return "-"
+
+
+def summarise(results: Results, executed: int, repeats: int) -> list[dict[str, Any]]:
+    """One contract record per decoder (see the benchmarks issue): speed spread, passes, Hz, exactness."""
+    ar = results.trials["AR"]
+    ar_ms = 1000.0 * statistics.median(t.seconds for t in ar)
+    records = []
+    for decoder in results.decoders:
+        trials = results.trials[decoder.label]
+        ms = 1000.0 * statistics.median(t.seconds for t in trials)
+        same = [t.tokens == a.tokens for t, a in zip(trials, ar)]
+        windows = Counter(w for t in trials for w in t.windows)
+        fixed = [t.fixed_tokens for t in trials if t.fixed_tokens is not None]
+        records.append(
+            {
+                "policy": POLICY_NAME,
+                "model_variant": "base",
+                "method": decoder.method,
+                "horizon": decoder.horizon,
+                "init": decoder.init,
+                "options": _options(decoder),
+                "label": decoder.label,
+                "tokens_per_s": _spread([len(t.tokens) / t.seconds for t in trials]),
+                "forward_passes_per_chunk": statistics.mean(t.target_passes for t in trials),
+                "draft_forward_passes_per_chunk": (
+                    statistics.mean(t.draft_passes for t in trials) if decoder.draft_model() is not None else None
+                ),
+                "iterations": statistics.mean(statistics.mean(t.iterations) for t in trials),
+                "fixed_tokens": statistics.mean(fixed) if fixed else None,
+                "ms_per_chunk": ms,
+                "hz": executed * 1000.0 / ms,
+                "speedup_vs_ar": ar_ms / ms,
+                "exact": all(same),
+                "exact_fraction": sum(same) / len(same),
+                "malformed_fraction": sum(not t.valid for t in trials) / len(trials),
+                "samples": len(trials) // repeats,
+                "repeats": repeats,
+                "pass_windows": {str(w): c / len(trials) for w, c in sorted(windows.items())},
+            }
+        )
+    return records
+
+
+def ours(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The small VLA's records (the results file may also hold other policies', e.g. pi0_fast)."""
+    return [r for r in records if r.get("policy", POLICY_NAME) == POLICY_NAME]
+
+
+def _exact(record: dict[str, Any]) -> str:
+    return "yes" if record["exact"] else f"no ({100 * record['exact_fraction']:.0f}% equal)"
+
+
+def markdown_table(records: Sequence[dict[str, Any]]) -> str:
+    head = (
+        "| decoder | passes/chunk | draft passes | iterations/block | fixed tokens | ms/chunk | "
+        "tokens/s min / mean / max | Hz | vs AR | exact |\n|---|---|---|---|---|---|---|---|---|---|\n"
+    )
+
+    def opt(value: float | None, fmt: str = ".2f") -> str:
+        return "-" if value is None else format(value, fmt)
+
+    body = "".join(
+        f"| {r['label']} | {r['forward_passes_per_chunk']:.2f} | {opt(r['draft_forward_passes_per_chunk'], '.1f')} | "
+        f"{r['iterations']:.2f} | {opt(r['fixed_tokens'])} | {r['ms_per_chunk']:.2f} | "
+        f"{r['tokens_per_s']['min']:.0f} / {r['tokens_per_s']['mean']:.0f} / {r['tokens_per_s']['max']:.0f} | "
+        f"{r['hz']:.1f} | {r['speedup_vs_ar']:.2f}x | {_exact(r)} |\n"
+        for r in ours(records)
+    )
+    return head + body
+
+
+def horizon_table(records: Sequence[dict[str, Any]], init: str = "random") -> str:
+    """The paper's decoding-horizon table: horizon against fixed tokens, speed and Hz (one init)."""
+    rows = [
+        r for r in ours(records) if r["method"] == "autoregressive" or (r["method"] == "jacobi" and r["init"] == init)
+    ]
+    head = "| horizon | fixed tokens | tokens/s (mean) | Hz | passes/chunk |\n|---|---|---|---|---|\n"
+    body = "".join(
+        f"| {'AR' if r['method'] == 'autoregressive' else r['horizon']} | {r['fixed_tokens'] or 0:.2f} | "
+        f"{r['tokens_per_s']['mean']:.0f} | {r['hz']:.1f} | {r['forward_passes_per_chunk']:.2f} |\n"
+        for r in rows
+    )
+    return head + body
+
+
+def write_report(report: dict[str, Any], out: Path) -> list[Path]:
+    """JSON, Markdown and the two PNGs, each written atomically; records of other policies are kept."""
+    from .plots import plot_decoding_speed
+
+    if out.exists():
+        import json
+
+        kept = [r for r in json.loads(out.read_text()).get("runs", []) if r.get("policy") not in (None, POLICY_NAME)]
+        report["runs"] = [*report["runs"], *kept]
+    paths = [atomic_write_json(out, report)]
+    text = (
+        f"Machine: {report['machine']}\n\nModel: {report['model']}\n\n{markdown_table(report['runs'])}\n"
+        f"Decoding horizon (init=random, as in the paper):\n\n{horizon_table(report['runs'])}"
+    )
+    paths.append(atomic_write_text(out.with_suffix(".md"), text))
+    paths += plot_decoding_speed(ours(report["runs"]), out.parent, out.stem)
+    return paths
+
+
+def _int_list(text: str, policy: VLAPolicy) -> list[int]:
+    """Horizons, where ``D`` is the action dimension and ``l`` the chunk's generated tokens (m*D + 1)."""
+    names = {"D": policy.config.action_dim, "l": policy.chunk_format.n_action_tokens + 1}
+    try:
+        return [names[h] if h in names else int(h) for h in text.split(",") if h]
+    except ValueError as err:
+        raise SystemExit(f"--horizons {text!r}: give integers or D / l, comma-separated") from err
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="pdvla bench", description=__doc__)
+    p.add_argument("--policy", type=Path, default=SHIPPED, help="VLAPolicy folder or LeRobot pdvla checkpoint")
+    p.add_argument("--dataset", type=Path, required=True, help="LeRobotDataset root to replay observations from")
+    p.add_argument("--draft", type=Path, default=SHIPPED_DRAFT, help="smaller VLA for assisted generation")
+    p.add_argument("--no-draft", action="store_true", help="skip assisted generation")
+    p.add_argument("--horizons", default="D,16,l", help="Jacobi block sizes; D and l name the paper's {7, 37}")
+    p.add_argument("--inits", default="random,pad,warm_start", help="Jacobi initial guesses")
+    p.add_argument("--prompt-lookup", type=int, default=10, help="prompt_lookup_num_tokens (0 skips it)")
+    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--per-episode", type=int, default=6, help="query frames per episode")
+    p.add_argument("--executed", type=int, default=None, help="steps executed between calls (default: the chunk)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results/decoding_speed.json"))
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    args = parse_args(argv)
+    policy, state_keys, camera_keys = load_policy(args.policy)
+    m = policy.config.chunk_size
+    executed = m if args.executed is None else args.executed
+    if not 1 <= executed <= m:
+        raise SystemExit(f"--executed must be within 1..{m} (the chunk size), got {executed}")
+    inits = [init for init in args.inits.split(",") if init]
+    decoders: list[Decoder] = [Jacobi(h, init) for h in _int_list(args.horizons, policy) for init in inits]
+    if args.prompt_lookup:
+        decoders.append(PromptLookup(args.prompt_lookup))
+    draft_info = None
+    if not args.no_draft:
+        if not args.draft.exists():
+            raise SystemExit(f"--draft {args.draft} does not exist: train one (README, Benchmark) or pass --no-draft")
+        draft, _, _ = load_policy(args.draft)
+        check_draft(policy, draft)
+        decoders.append(Assisted(draft.model, name=args.draft.name))
+        draft_info = {"path": str(args.draft), "parameters": sum(p.numel() for p in draft.model.parameters())}
+    every = executed
+    observations = replay_observations(args.dataset, m, state_keys, camera_keys, args.episodes, args.per_episode, every)
+    if not observations:
+        raise SystemExit(f"--dataset {args.dataset} gave no observations")
+    results = run(policy, observations, decoders, args.repeats, executed, progress=not args.no_progress)
+    records = summarise(results, executed, args.repeats)
+    report = {
+        "machine": machine_info(),
+        "model": {
+            "path": str(args.policy),
+            "parameters": sum(p.numel() for p in policy.model.parameters()),
+            "chunk": f"{m} x {policy.config.action_dim} = {policy.chunk_format.n_action_tokens} action tokens + end",
+            "draft": draft_info,
+        },
+        "dataset": {"path": str(args.dataset), "observations": len(observations), "executed_steps": executed},
+        "runs": records,
+    }
+    write_report(report, args.out)
+    print(markdown_table(records))
+    print(horizon_table(records))
+    return records
