@@ -148,9 +148,10 @@ def test_benchmark_on_a_trained_vla_checks_exactness_and_can_fail(trained_policy
     decoders = [Jacobi(4, "random"), Jacobi(l, "warm_start"), PromptLookup(5), Assisted(trained_policy.model, "self")]
     results = run(trained_policy, obs, decoders, repeats=1, warmup=0, progress=False)
     records = {r["label"]: r for r in summarise(results, executed=5, repeats=1)}
-    assert records["AR"]["exact"] and l - 2 < records["AR"]["forward_passes_per_chunk"] <= l - 1
+    assert all(t.target_passes == len(t.tokens) - 1 for t in results.trials["AR"])  # one pass per token
+    ar_passes = records["AR"]["forward_passes_per_chunk"]
     jacobi = records[f"Jacobi n={l} warm_start"]
-    assert jacobi["exact"] and jacobi["forward_passes_per_chunk"] < l - 1  # a trained model converges early
+    assert jacobi["exact"] and jacobi["forward_passes_per_chunk"] < ar_passes  # a trained model converges early
     assert records["assisted (self)"]["exact"]  # the target as its own draft accepts every proposal
     assert records["assisted (self)"]["draft_forward_passes_per_chunk"] > 0
     assert sum(jacobi["pass_windows"].values()) == pytest.approx(jacobi["forward_passes_per_chunk"])

@@ -2,7 +2,7 @@
 
 from importlib import resources
 
-from .api import DECODINGS, JacobiGenerationMixin, disable, enable, is_enabled
+from .api import DECODINGS, JacobiGenerationMixin, disable, enable, is_enabled, last_stats
 from .cache import CacheRollbackError
 from .guesses import make_initial_guess
 from .jacobi import accepted_length, jacobi_generate
@@ -23,6 +23,7 @@ __all__ = [
     "enable",
     "is_enabled",
     "jacobi_generate",
+    "last_stats",
     "make_initial_guess",
 ]
 

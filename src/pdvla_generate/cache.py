@@ -2,8 +2,10 @@
 
 A Jacobi pass writes the whole window into the cache; only the converged prefix may stay. Every
 cache type forgets the rest differently, and transformers changed the ``crop`` signature
-(4.x: a length or a negative count; 5.27: only a negative count). Everything that touches a
-cache's length lives here, so the decoding loop only says "keep ``n`` positions".
+(4.x: a length or a negative count; 5.27: only a negative count). 4.40 models hand back the
+legacy format, a tuple of per-layer (key, value) tuples, which is rolled back by slicing.
+Everything that touches a cache's length lives here, so the decoding loop only says "keep ``n``
+positions".
 """
 
 from __future__ import annotations
@@ -12,11 +14,16 @@ from typing import Any
 
 import torch
 
-__all__ = ["CacheRollbackError", "cache_length", "prepare_for_rollback", "rollback"]
+__all__ = ["CacheRollbackError", "cache_length", "is_legacy", "prepare_for_rollback", "rollback"]
 
 
 class CacheRollbackError(ValueError):
     """The cache cannot forget the unconverged part of a Jacobi window."""
+
+
+def is_legacy(cache: Any) -> bool:
+    """A 4.x legacy cache: a tuple of per-layer ``(key, value)`` tensors ``[batch, heads, length, dim]``."""
+    return isinstance(cache, tuple) and len(cache) > 0 and isinstance(cache[0], tuple)
 
 
 def _layers(cache: Any) -> list[Any]:
@@ -36,6 +43,8 @@ def prepare_for_rollback(cache: Any, max_length: int) -> bool:
     """
     if cache is None:
         return False
+    if is_legacy(cache):
+        return True
     if hasattr(cache, "activate_past_recording"):
         cache.activate_past_recording()
         return bool(getattr(cache, "is_croppable", True))
@@ -50,6 +59,8 @@ def prepare_for_rollback(cache: Any, max_length: int) -> bool:
 
 def cache_length(cache: Any) -> int:
     """Number of positions the cache holds."""
+    if is_legacy(cache):
+        return int(cache[0][0].shape[-2])
     return int(cache.get_seq_length())
 
 
@@ -58,12 +69,15 @@ def rollback(cache: Any, current: int, keep: int) -> Any:
 
     ``current`` is the length the decoder tracks. Layers with ``crop`` crop; static layers without
     it (4.57, 5.5) get their stale slots zeroed, since they count their length as non-zero slots.
+    A legacy tuple cache comes back as a new tuple of slices (callers must use the return value).
     """
     drop = current - keep
     if drop < 0:
         raise CacheRollbackError(f"cannot roll a cache of length {current} forward to {keep}")
     if drop == 0:
         return cache
+    if is_legacy(cache):
+        return tuple(tuple(t[..., :keep, :] for t in layer) for layer in cache)
     layers = _layers(cache)
     if not layers and hasattr(cache, "crop"):
         layers = [cache]

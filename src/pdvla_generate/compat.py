@@ -5,6 +5,10 @@ of a k-token window on a warm cache, and advance the per-sequence keyword argume
 mask, position ids, token type ids) by n committed tokens. 4.x slices inputs by
 ``cache_position`` and calls the cache ``past_key_values``; 5.x slices by
 ``next_sequence_length`` and, from 5.27 on, calls it ``cache``. This module hides that.
+
+Drivers that cannot go through ``generate`` at all (4.40 has no ``custom_generate`` hook) get
+generate's own preparation from :func:`greedy_setup`, built from helpers that kept their
+signatures from 4.40 to 5.27.
 """
 
 from __future__ import annotations
@@ -15,8 +19,20 @@ from typing import Any
 
 import torch
 from transformers import GenerationMixin
+from transformers.generation.logits_process import LogitsProcessorList
+from transformers.generation.stopping_criteria import StoppingCriteriaList
 
-__all__ = ["CACHE_KEYS", "cache_key", "extend_kwargs", "prefill", "window_inputs", "output_cache"]
+__all__ = [
+    "CACHE_KEYS",
+    "cache_key",
+    "extend_kwargs",
+    "forward_cache_key",
+    "greedy_setup",
+    "prefill",
+    "supports_custom_generate",
+    "window_inputs",
+    "output_cache",
+]
 
 CACHE_KEYS = ("cache", "past_key_values")
 
@@ -24,6 +40,62 @@ CACHE_KEYS = ("cache", "past_key_values")
 @cache
 def _generation_takes(name: str) -> bool:
     return name in inspect.signature(GenerationMixin.prepare_inputs_for_generation).parameters
+
+
+@cache
+def supports_custom_generate() -> bool:
+    """Whether this release's generate has the ``custom_generate`` hook (4.57 on; 4.40 lacks it)."""
+    return "custom_generate" in inspect.signature(GenerationMixin.generate).parameters
+
+
+def forward_cache_key(module: Any) -> str:
+    """The keyword ``module.forward`` takes its cache by: ``cache`` from 5.27 on, ``past_key_values`` before."""
+    return "cache" if _forward_takes(type(module), "cache") else "past_key_values"
+
+
+def greedy_setup(
+    model: Any, input_ids: torch.LongTensor, kwargs: dict
+) -> tuple[Any, LogitsProcessorList, StoppingCriteriaList, dict]:
+    """generate's preparation without generate: (generation config, logits processors, stopping criteria, model kwargs).
+
+    The generation config merges the model's with ``kwargs`` and gets its lengths from the prompt
+    (``max_new_tokens`` -> ``max_length``); processors and criteria are the ones generate builds
+    for it, plus any passed in ``kwargs``. What is left of ``kwargs`` goes to the model.
+    """
+    kwargs = dict(kwargs)
+    processors = LogitsProcessorList(kwargs.pop("logits_processor", None) or [])
+    criteria = StoppingCriteriaList(kwargs.pop("stopping_criteria", None) or [])
+    tokenizer = kwargs.pop("tokenizer", None)
+    defaults = {"has_default_max_length": kwargs.get("max_length") is None}
+    defaults["has_default_min_length"] = kwargs.get("min_length") is None
+    config, model_kwargs = model._prepare_generation_config(kwargs.pop("generation_config", None), **kwargs)
+    if hasattr(model, "_prepare_special_tokens"):
+        model._prepare_special_tokens(config, "attention_mask" in model_kwargs, device=input_ids.device)
+    length = input_ids.shape[1]
+    model._prepare_generated_length(
+        config, **defaults, model_input_name="input_ids", input_ids_length=length, inputs_tensor=input_ids
+    )
+    processors = _call_accepting(
+        model._get_logits_processor,
+        generation_config=config,
+        input_ids_seq_length=length,
+        encoder_input_ids=input_ids,
+        prefix_allowed_tokens_fn=None,
+        logits_processor=processors,
+        device=input_ids.device,
+        model_kwargs=model_kwargs,
+    )
+    extra = {"tokenizer": tokenizer} if tokenizer is not None else {}
+    criteria = _call_accepting(
+        model._get_stopping_criteria, generation_config=config, stopping_criteria=criteria, **extra
+    )
+    return config, processors, criteria, model_kwargs
+
+
+def _call_accepting(fn: Any, **kwargs: Any) -> Any:
+    """Call ``fn`` with the keywords its signature on this release takes."""
+    params = inspect.signature(fn).parameters
+    return fn(**{k: v for k, v in kwargs.items() if k in params})
 
 
 def cache_key(model_kwargs: dict) -> str:

@@ -1,12 +1,9 @@
 """Exact Jacobi (PD-VLA) decoding behind transformers' ``custom_generate`` hook.
 
-Greedy decoding solves ``y_i = argmax p(y | y_<i, x)`` one token per forward pass. Jacobi
-iteration guesses a whole block, runs one causal forward over it, and replaces every guess by
-the model's argmax at its position. A token whose prefix is all correct is itself correct, so
-each pass commits at least one token and the fixed point is the greedy output, reached in at
-most n passes for a block of n (Gauss-Seidel across blocks when the horizon is shorter than
-the output). Only the unconverged part of the block is fed again; the cache keeps the committed
-prefix and forgets the rest.
+generate prepares everything (generation config, cache, multimodal encoding, logits processors,
+stopping criteria) and calls :func:`jacobi_generate`, which prefills the prompt as the release's
+own greedy loop does and runs the shared fixed-point loop (``fixed_point.solve_blocks``) with the
+model's forward as the block model.
 """
 
 from __future__ import annotations
@@ -14,6 +11,7 @@ from __future__ import annotations
 import time
 import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass, fields
 from typing import Any
 
 import torch
@@ -22,21 +20,20 @@ from transformers.generation.stopping_criteria import StoppingCriteriaList
 
 from .cache import cache_length, prepare_for_rollback, rollback
 from .compat import cache_key, extend_kwargs, output_cache, prefill, window_inputs
-from .guesses import InitSpec, make_initial_guess
-from .stats import JacobiDecoderOnlyOutput, JacobiStats, count_fixed
+from .fixed_point import Output, accepted_length, emit_first, solve_blocks
+from .guesses import InitialGuess, InitSpec, make_initial_guess
+from .stats import JacobiDecoderOnlyOutput, JacobiStats, remember
 
-__all__ = ["jacobi_generate", "accepted_length", "check_horizon", "check_generation_config"]
-
-
-def accepted_length(guesses: torch.LongTensor, outputs: torch.LongTensor) -> torch.LongTensor:
-    """Tokens committed by one pass, per row.
-
-    ``guesses[:, i]`` was fed at window position i + 1 and ``outputs[:, i]`` is the model's token
-    for that position given the window before it. The first output is always right (its prefix is
-    committed); each further one is right while every earlier guess matched.
-    """
-    matches = (guesses == outputs).long()
-    return 1 + matches.cumprod(dim=-1).sum(dim=-1)
+__all__ = [
+    "jacobi_generate",
+    "accepted_length",
+    "check_horizon",
+    "check_generation_config",
+    "finish",
+    "JACOBI_KWARGS",
+    "JacobiOptions",
+    "rollback_horizon",
+]
 
 
 def check_horizon(horizon: Any, max_new_tokens: int) -> int:
@@ -70,54 +67,54 @@ def check_generation_config(generation_config: Any) -> None:
         raise ValueError("greedy decoding returns one sequence per prompt: set num_return_sequences=1")
 
 
-class _Output:
-    """The growing output: appends tokens one at a time and applies the stopping criteria like AR does."""
+@dataclass
+class JacobiOptions:
+    """The keywords Jacobi decoding adds to generate (see :func:`jacobi_generate`); none changes the output."""
 
-    def __init__(
-        self, input_ids: torch.LongTensor, stopping_criteria: StoppingCriteriaList, generation_config: Any
-    ) -> None:
-        self.ids = input_ids
-        self.prompt_length = input_ids.shape[1]
-        self.stopping_criteria = stopping_criteria
-        self.max_length = int(generation_config.max_length)
-        self.pad = generation_config._pad_token_tensor
-        self.has_eos = any(hasattr(c, "eos_token_id") for c in stopping_criteria)
-        want = bool(generation_config.return_dict_in_generate)
-        self.scores: tuple | None = () if want and generation_config.output_scores else None
-        self.logits: tuple | None = () if want and generation_config.output_logits else None
-        self.unfinished = torch.ones(input_ids.shape[0], dtype=torch.bool, device=input_ids.device)
+    horizon: int | None = None
+    init: InitSpec = "random"
+    init_token_ids: Sequence[int] | torch.Tensor | None = None
+    seed: int | None = None
+    generator: torch.Generator | None = None
+
+    @classmethod
+    def pop_from(cls, kwargs: dict) -> JacobiOptions:
+        """Take the Jacobi keywords out of a generate call's ``kwargs``."""
+        return cls(**{f.name: kwargs.pop(f.name) for f in fields(cls) if f.name in kwargs})
+
+    def guess(self, vocab_size: int, generation_config: Any) -> InitialGuess:
+        return make_initial_guess(
+            self.init,
+            vocab_size=vocab_size,
+            pad_token_id=_pad_id(generation_config),
+            init_token_ids=self.init_token_ids,
+            generator=self.generator,
+            seed=self.seed,
+        )
+
+
+JACOBI_KWARGS = tuple(f.name for f in fields(JacobiOptions))
+
+
+class _ForwardBlocks:
+    """The model's own forward as a :class:`~pdvla_generate.fixed_point.BlockModel`, inputs built like generate's."""
+
+    def __init__(self, model: Any, key: str, model_kwargs: dict) -> None:
+        self.model = model
+        self.key = key
+        self.kwargs = model_kwargs
 
     @property
-    def remaining(self) -> int:
-        return self.max_length - self.ids.shape[1]
+    def cache(self) -> Any:
+        return self.kwargs[self.key]
 
-    def mask_finished(self, tokens: torch.LongTensor) -> torch.LongTensor:
-        """Finished rows emit padding, as in transformers' greedy loop."""
-        if not self.has_eos or self.pad is None:
-            return tokens
-        keep = self.unfinished.view(-1, *([1] * (tokens.dim() - 1)))
-        return torch.where(keep, tokens, self.pad.to(tokens.device))
+    def run(self, sequence: torch.LongTensor, r: int, past: int) -> torch.Tensor:
+        step = self.model(**window_inputs(self.model, sequence, r, past, self.kwargs), return_dict=True)
+        return step.logits[:, -r:]
 
-    def emit(self, tokens: torch.LongTensor, scores: torch.Tensor, logits: torch.Tensor) -> bool:
-        """Append one token per row; True when every row has stopped."""
-        self.ids = torch.cat([self.ids, self.mask_finished(tokens)[:, None]], dim=-1)
-        if self.scores is not None:
-            self.scores += (scores,)
-        if self.logits is not None:
-            self.logits += (logits,)
-        self.unfinished &= ~self.stopping_criteria(self.ids, self.scores).to(self.unfinished.device)
-        return not bool(self.unfinished.any())
-
-
-def _process(
-    logits_processor: LogitsProcessorList, window_ids: torch.LongTensor, logits: torch.Tensor, base: int
-) -> torch.Tensor:
-    """Apply the processors at each window position with the prefix AR would have at that step."""
-    if len(logits_processor) == 0:
-        return logits
-    return torch.stack(
-        [logits_processor(window_ids[:, : base + i], logits[:, i].clone()) for i in range(logits.shape[1])], dim=1
-    )
+    def keep(self, past: int, fed: int, kept: int) -> None:
+        self.kwargs[self.key] = rollback(self.cache, past + fed, past + kept)
+        self.kwargs = extend_kwargs(self.kwargs, kept)
 
 
 def jacobi_generate(
@@ -149,78 +146,49 @@ def jacobi_generate(
     if model_kwargs.get(key) is None:
         raise ValueError("decoding='jacobi' needs a KV cache: call generate with use_cache=True (the default)")
 
-    out = _Output(input_ids, stopping_criteria, generation_config)
+    out = Output.for_generate(input_ids, stopping_criteria, generation_config)
     horizon = check_horizon(horizon, out.remaining)
     stats = JacobiStats(horizon=horizon)
 
     outputs, model_kwargs = prefill(model, input_ids, generation_config, model_kwargs)
     model_kwargs.pop("logits_to_keep", None)
     cache = output_cache(outputs)
-    cache = cache if cache is not None else model_kwargs[key]
-    model_kwargs[key] = cache
-    past = cache_length(cache)
-    raw = outputs.logits[:, -1].to(dtype=torch.float32, copy=True)
+    model_kwargs[key] = cache if cache is not None else model_kwargs[key]
+    past = cache_length(model_kwargs[key])
+    emit_first(out, logits_processor, outputs.logits[:, -1])
+    vocab_size = outputs.logits.shape[-1]
     del outputs
-    scores = logits_processor(out.ids, raw.clone()) if len(logits_processor) else raw
-    done = out.emit(scores.argmax(-1), scores, raw)
     stats.prefill_time_s = time.perf_counter() - start
 
-    guess = make_initial_guess(
-        init,
-        vocab_size=raw.shape[-1],
-        pad_token_id=_pad_id(generation_config),
-        init_token_ids=init_token_ids,
-        generator=generator,
-        seed=seed,
+    options = JacobiOptions(horizon, init, init_token_ids, seed, generator)
+    guess = options.guess(vocab_size, generation_config)
+    horizon = rollback_horizon(model_kwargs[key], past + out.remaining + horizon + 1, horizon, stats)
+    blocks = _ForwardBlocks(model, key, model_kwargs)
+    solve_blocks(out, blocks, past=past, horizon=horizon, guess=guess, logits_processor=logits_processor, stats=stats)
+    return finish(model, out, blocks.cache, key, stats, start, generation_config)
+
+
+def rollback_horizon(cache: Any, max_length: int, horizon: int, stats: JacobiStats) -> int:
+    """``horizon``, or 1 (plain AR steps, with a warning) when ``cache`` cannot forget rejected guesses."""
+    if prepare_for_rollback(cache, max_length) or horizon == 1:
+        return horizon
+    warnings.warn(
+        f"this {type(cache).__name__} (e.g. a sliding-window cache longer than its window) cannot roll back "
+        "rejected guesses on this transformers release; decoding='jacobi' falls back to one token per pass "
+        "(plain autoregressive steps, same output). transformers >= 5.27 rolls such caches back.",
+        RuntimeWarning,
+        stacklevel=3,
     )
-    if not prepare_for_rollback(cache, past + out.remaining + horizon + 1) and horizon > 1:
-        warnings.warn(
-            f"this {type(cache).__name__} (e.g. a sliding-window cache longer than its window) cannot roll back "
-            "rejected guesses on this transformers release; decoding='jacobi' falls back to one token per pass "
-            "(plain autoregressive steps, same output). transformers >= 5.27 rolls such caches back.",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-        horizon = 1
-        stats.fell_back_to_autoregressive = True
+    stats.fell_back_to_autoregressive = True
+    return 1
 
-    while not done and out.remaining > 0:
-        n = min(horizon, out.remaining)
-        block = guess(out.ids, out.prompt_length, n).to(input_ids.device)
-        last_change = torch.zeros(block.shape, dtype=torch.long, device=block.device)
-        counted = torch.zeros(block.shape, dtype=torch.bool, device=block.device)
-        solved = passes = 0
-        while solved < n and not done:
-            r = n - solved
-            base = out.ids.shape[1]
-            window_ids = torch.cat([out.ids, block[:, : r - 1]], dim=-1)
-            step = model(**window_inputs(model, window_ids, r, past, model_kwargs), return_dict=True)
-            passes += 1
-            raw = step.logits[:, -r:].to(dtype=torch.float32)
-            del step
-            scores = _process(logits_processor, window_ids, raw, base)
-            new = out.mask_finished(scores.argmax(-1))
-            accept = torch.where(out.unfinished, accepted_length(block[:, : r - 1], new[:, : r - 1]), r)
-            commit = int(accept.min())
-            changed = new != block
-            last_change[:, solved:] = torch.where(changed, passes, last_change[:, solved:])
-            emitted = 0
-            while emitted < commit and not done:
-                counted[:, solved + emitted] = out.unfinished
-                done = out.emit(new[:, emitted], scores[:, emitted], raw[:, emitted])
-                emitted += 1
-            stats.accepted_per_iteration.append(emitted)
-            model_kwargs[key] = cache = rollback(cache, past + r, past + emitted)
-            model_kwargs = extend_kwargs(model_kwargs, emitted)
-            past += emitted
-            block = new[:, emitted:]
-            solved += emitted
-        stats.iterations.append(passes)
-        stats.forward_passes += passes
-        stats.fixed_tokens += count_fixed(last_change, counted)
 
-    stats.new_tokens = out.ids.shape[1] - out.prompt_length
+def finish(
+    model: Any, out: Output, cache: Any, key: str, stats: JacobiStats, start: float, generation_config: Any
+) -> JacobiDecoderOnlyOutput | torch.LongTensor:
+    """The generate-style result; the stats are also kept on the model for :func:`~pdvla_generate.last_stats`."""
     stats.wall_time_s = time.perf_counter() - start
+    remember(model, stats)
     if not generation_config.return_dict_in_generate:
         return out.ids
     return _as_output(out, cache, key, stats)
@@ -238,8 +206,8 @@ def _pad_id(generation_config: Any) -> int | None:
     return None
 
 
-def _as_output(out: _Output, cache: Any, key: str, stats: JacobiStats) -> JacobiDecoderOnlyOutput:
-    fields = JacobiDecoderOnlyOutput.__dataclass_fields__
-    cache_field = next((name for name in (key, "past_key_values", "cache") if name in fields), None)
+def _as_output(out: Output, cache: Any, key: str, stats: JacobiStats) -> JacobiDecoderOnlyOutput:
+    names = JacobiDecoderOnlyOutput.__dataclass_fields__
+    cache_field = next((name for name in (key, "past_key_values", "cache") if name in names), None)
     extra = {cache_field: cache} if cache_field else {}
     return JacobiDecoderOnlyOutput(sequences=out.ids, scores=out.scores, logits=out.logits, jacobi=stats, **extra)

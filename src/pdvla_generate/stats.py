@@ -8,7 +8,9 @@ from dataclasses import dataclass, field
 import torch
 from transformers.generation.utils import GenerateDecoderOnlyOutput
 
-__all__ = ["JacobiStats", "JacobiDecoderOnlyOutput", "count_fixed"]
+__all__ = ["JacobiStats", "JacobiDecoderOnlyOutput", "count_fixed", "last_stats", "remember"]
+
+_LAST = "_pdvla_last_stats"
 
 
 @dataclass
@@ -64,3 +66,17 @@ def count_fixed(last_change: torch.Tensor, valid: torch.Tensor) -> int:
     prefix_right = torch.cummax(last_change, dim=-1).values
     prefix_right = torch.cat([torch.zeros_like(prefix_right[:, :1]), prefix_right[:, :-1]], dim=-1)
     return int(((last_change < prefix_right) & valid).sum())
+
+
+def remember(model: object, stats: JacobiStats) -> None:
+    """Keep the stats of the latest Jacobi call on the model, for callers that only see token ids."""
+    try:
+        setattr(model, _LAST, stats)
+    except (AttributeError, TypeError):
+        pass  # a model that refuses attributes simply has no last_stats
+
+
+def last_stats(model: object) -> JacobiStats | None:
+    """The :class:`JacobiStats` of the model's latest ``decoding="jacobi"`` call (e.g. inside OpenVLA's
+    ``predict_action``, which returns only actions), or None before the first one."""
+    return getattr(model, _LAST, None)
