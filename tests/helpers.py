@@ -7,6 +7,7 @@ from functools import cache
 import torch
 
 import pdvla_generate as pg
+from pdvla_generate.jacobi import JACOBI_KWARGS
 from pdvla_generate.tiny import build_tiny_model, tiny_inputs
 
 
@@ -22,9 +23,7 @@ def inputs(m, seed: int = 0, batch_size: int = 1, prompt_len: int = 8, padding: 
 def ar_and_jacobi(m, kwargs: dict, max_new_tokens: int = 37, **jacobi_kwargs):
     """Greedy transformers generate and Jacobi on the same inputs, both as return-dict outputs."""
     common = dict(max_new_tokens=max_new_tokens, do_sample=False, return_dict_in_generate=True)
-    extra = {
-        k: jacobi_kwargs.pop(k) for k in list(jacobi_kwargs) if k not in ("horizon", "init", "init_token_ids", "seed")
-    }
+    extra = {k: jacobi_kwargs.pop(k) for k in list(jacobi_kwargs) if k not in JACOBI_KWARGS}
     ar = m.generate(**kwargs, **common, **extra)
     jac = m.generate(**kwargs, **common, **extra, decoding="jacobi", **jacobi_kwargs)
     return ar, jac

@@ -181,7 +181,7 @@ def test_sliding_window_cache_longer_than_the_window():
         ({"horizon": "7"}, "positive integer"),
         ({"horizon": True}, "positive integer"),
         ({"num_beams": 2}, "num_beams"),
-        ({"do_sample": True}, "do_sample"),
+        ({"do_sample": True, "seed": 1.5}, "integer seed"),
         ({"prompt_lookup_num_tokens": 3}, "prompt"),
         ({"init": "zeros"}, "unknown init"),
         ({"init": torch.tensor([1, 10_000])}, "outside the vocabulary"),

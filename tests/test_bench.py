@@ -20,9 +20,10 @@ from pdvla_generate.bench.scaling import (
     projected_speedups,
     window_sizes,
 )
-from pdvla_generate.bench.vla import Observation, run, summarise, warm_start_guess, write_report
+from pdvla_generate.bench.vla import Observation, run, summarise, warm_starts, write_report
 from pdvla_generate.compat import cache_key
-from pdvla_generate.vla import VLAConfig
+from pdvla_generate.guesses import NgramPool
+from pdvla_generate.vla import VLAConfig, shifted_chunk
 from pdvla_generate.vla.train_vla import train
 
 
@@ -94,7 +95,7 @@ def test_projection_is_the_pass_ratio_when_passes_cost_the_same() -> None:
     assert chunk_cost(records[1]["pass_windows"], linear) == pytest.approx(44.0)
     assert projected_speedups(records, linear)["J"] == pytest.approx(20 / 44)
     assert interpolate({1: 1.0, 3: 3.0}, 2) == pytest.approx(2.0)
-    with pytest.raises(ValueError, match="no AR record"):
+    with pytest.raises(ValueError, match="hold no AR record"):
         projected_speedups(records[1:], flat)
 
 
@@ -122,7 +123,7 @@ def test_decoders_select_themselves_through_generate_keywords() -> None:
     ids = torch.arange(5)
     warm = torch.tensor([[1, 2, 3]])
     assert Greedy().kwargs(Context(ids)) == {}
-    assert Jacobi(7, "warm_start").kwargs(Context(ids, warm))["init"] is warm
+    assert Jacobi(7, "warm_start").kwargs(Context(ids, {"warm_start": warm}))["init"] is warm
     assert Jacobi(7, "warm_start").kwargs(Context(ids))["init"] == "random"  # first call of an episode
     assert PromptLookup(5).kwargs(Context(ids))["prompt_lookup_num_tokens"] == 5
     with pytest.raises(ValueError, match="unknown Jacobi init"):
@@ -131,27 +132,45 @@ def test_decoders_select_themselves_through_generate_keywords() -> None:
         Jacobi(0)
 
 
-def test_warm_start_guess_shifts_the_previous_chunk(trained_policy) -> None:
+def test_shifted_chunk_keeps_the_plan_and_holds_or_extrapolates() -> None:
+    previous = np.array([[[0.0, 1.0], [0.1, 1.0], [0.2, 0.8]]])  # [B=1, m=3, D=2]
+    held = shifted_chunk(previous, executed=1)
+    assert np.allclose(held, [[[0.1, 1.0], [0.2, 0.8], [0.2, 0.8]]])
+    moving = shifted_chunk(previous, executed=3, extrapolate=True)
+    assert np.allclose(moving, [[[0.3, 0.6], [0.4, 0.4], [0.5, 0.2]]])
+    with pytest.raises(ValueError, match="executed must be within"):
+        shifted_chunk(previous, executed=4)
+
+
+def test_warm_starts_shift_the_previous_chunk(trained_policy) -> None:
     fmt = trained_policy.chunk_format
     first = int(trained_policy.action_tokenizer.first_action_id)
-    previous = [first + i for i in range(fmt.n_action_tokens)] + [fmt.end_token_id]
-    guess = warm_start_guess(trained_policy, previous, executed=2)
-    body = np.asarray(previous[:-1]).reshape(fmt.chunk_size, fmt.action_dim)
-    expected = np.concatenate([body[2:], body[-1:], body[-1:]]).reshape(-1)
-    assert guess[0, :-1].tolist() == expected.tolist() and guess[0, -1] == fmt.end_token_id
-    assert warm_start_guess(trained_policy, previous[:3], executed=2) is None  # a malformed chunk gives no guess
+    body = first + 40 + 8 * np.arange(fmt.n_action_tokens).reshape(fmt.chunk_size, fmt.action_dim) % 150
+    previous = [*body.reshape(-1).tolist(), fmt.end_token_id]
+    guesses = warm_starts(trained_policy, previous, executed=2)
+    held = guesses["warm_start"][0]
+    assert held[-1] == fmt.end_token_id
+    rows = held[:-1].reshape(fmt.chunk_size, fmt.action_dim).numpy()
+    expected = trained_policy.encode_actions(trained_policy.decode_tokens(np.asarray([previous]))[0][0])
+    assert (rows[:3] == expected[2:]).all() and (rows[3:] == expected[-1]).all()
+    moving = guesses["warm_start_extrapolate"][0][:-1].reshape(fmt.chunk_size, fmt.action_dim).numpy()
+    assert (moving[:3] == rows[:3]).all() and not (moving[3:] == rows[3:]).all()
+    assert warm_starts(trained_policy, previous[:3], executed=2) == {}  # a malformed chunk gives no guess
 
 
 def test_benchmark_on_a_trained_vla_checks_exactness_and_can_fail(trained_policy, tmp_path) -> None:
     obs = _observations(trained_policy)
     l = trained_policy.chunk_format.n_action_tokens + 1  # noqa: E741 - the paper's name
-    decoders = [Jacobi(4, "random"), Jacobi(l, "warm_start"), PromptLookup(5), Assisted(trained_policy.model, "self")]
+    pool = NgramPool()
+    decoders = [Jacobi(4, "random"), Jacobi(l, "warm_start"), Jacobi(l, "random", refine=pool, refine_name="ngram"),
+                PromptLookup(5), Assisted(trained_policy.model, "self")]  # fmt: skip
     results = run(trained_policy, obs, decoders, repeats=1, warmup=0, progress=False)
     records = {r["label"]: r for r in summarise(results, executed=5, repeats=1)}
     assert all(t.target_passes == len(t.tokens) - 1 for t in results.trials["AR"])  # one pass per token
     ar_passes = records["AR"]["forward_passes_per_chunk"]
     jacobi = records[f"Jacobi n={l} warm_start"]
     assert jacobi["exact"] and jacobi["forward_passes_per_chunk"] < ar_passes  # a trained model converges early
+    assert records[f"Jacobi n={l} random + ngram"]["exact"] and pool.table  # the pool saw the chunks
     assert records["assisted (self)"]["exact"]  # the target as its own draft accepts every proposal
     assert records["assisted (self)"]["draft_forward_passes_per_chunk"] > 0
     assert sum(jacobi["pass_windows"].values()) == pytest.approx(jacobi["forward_passes_per_chunk"])
@@ -172,3 +191,11 @@ def test_benchmark_on_a_trained_vla_checks_exactness_and_can_fail(trained_policy
         assert all(key in r for r in saved if r["policy"] != "pi0_fast")
     assert all(p.exists() and p.stat().st_size > 0 for p in paths)
     assert {p.suffix for p in paths} == {".json", ".md", ".png"}
+    distilled = [{**r, "model_variant": "distilled"} for r in records.values()]
+    write_report({"machine": {}, "model": {}, "runs": distilled}, out, "distilled")
+    write_report({"machine": {}, "model": {}, "runs": list(records.values())}, out)  # base again: replaced
+    saved = json.loads(out.read_text())["runs"]
+    variants = [r.get("model_variant") for r in saved if r["policy"] != "pi0_fast"]
+    assert variants.count("base") == variants.count("distilled") == len(records)
+    assert "model_variant = distilled" in out.with_suffix(".md").read_text()
+    assert (tmp_path / "speed_distilled_horizon.png").exists()

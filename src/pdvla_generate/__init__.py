@@ -4,8 +4,9 @@ from importlib import resources
 
 from .api import DECODINGS, JacobiGenerationMixin, disable, enable, is_enabled, last_stats
 from .cache import CacheRollbackError
-from .guesses import make_initial_guess
+from .guesses import NgramPool, StepExtrapolation, make_initial_guess
 from .jacobi import accepted_length, jacobi_generate
+from .sampling import GumbelNoise, sampling_processors
 from .stats import JacobiDecoderOnlyOutput, JacobiStats
 
 __version__ = "0.1.0"
@@ -13,9 +14,12 @@ __version__ = "0.1.0"
 __all__ = [
     "DECODINGS",
     "CacheRollbackError",
+    "GumbelNoise",
     "JacobiDecoderOnlyOutput",
     "JacobiGenerationMixin",
     "JacobiStats",
+    "NgramPool",
+    "StepExtrapolation",
     "__version__",
     "accepted_length",
     "custom_generate_path",
@@ -25,6 +29,7 @@ __all__ = [
     "jacobi_generate",
     "last_stats",
     "make_initial_guess",
+    "sampling_processors",
 ]
 
 

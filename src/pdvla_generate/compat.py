@@ -85,6 +85,9 @@ def greedy_setup(
         device=input_ids.device,
         model_kwargs=model_kwargs,
     )
+    if config.do_sample and hasattr(model, "_get_logits_warper"):  # < 4.42 builds the warpers apart
+        warpers = _call_accepting(model._get_logits_warper, generation_config=config, device=input_ids.device)
+        processors = LogitsProcessorList([*processors, *warpers])
     extra = {"tokenizer": tokenizer} if tokenizer is not None else {}
     criteria = _call_accepting(
         model._get_stopping_criteria, generation_config=config, stopping_criteria=criteria, **extra

@@ -24,7 +24,7 @@ import torch
 from transformers.generation.logits_process import LogitsProcessorList
 from transformers.generation.stopping_criteria import StoppingCriteriaList
 
-from .guesses import InitialGuess
+from .guesses import InitialGuess, Refiner
 from .stats import JacobiStats, count_fixed
 
 __all__ = ["BlockModel", "Output", "accepted_length", "emit_first", "process_window", "solve_blocks"]
@@ -147,13 +147,15 @@ def solve_blocks(
     guess: InitialGuess,
     logits_processor: LogitsProcessorList,
     stats: JacobiStats,
+    refine: Refiner | None = None,
 ) -> None:
     """Decode until ``out`` stops or is full, block after block of at most ``horizon`` tokens.
 
     ``past`` is the cache length after the prefill; the last token of ``out.ids`` is committed but
     not yet in the cache. Each pass feeds that token plus the unconverged guesses, commits the
     agreed prefix through ``out.emit`` (so stopping criteria act token by token, as in AR) and
-    tells ``model`` to keep only the committed positions.
+    tells ``model`` to keep only the committed positions. ``refine`` may rewrite the guesses for
+    the open positions between passes (``guesses.Refiner``); without it they are the model's outputs.
     """
     done = not bool(out.unfinished.any())
     while not done and out.remaining > 0:
@@ -184,6 +186,8 @@ def solve_blocks(
             past += emitted
             block = new[:, emitted:]
             solved += emitted
+            if refine is not None and solved < n and not done:
+                block = refine(out.ids, out.prompt_length, block, changed[:, emitted:]).to(block.device)
         stats.iterations.append(passes)
         stats.forward_passes += passes
         stats.fixed_tokens += count_fixed(last_change, counted)

@@ -154,3 +154,129 @@ def _check_ids(ids: torch.Tensor, vocab_size: int, what: str) -> None:
             f"{what} holds ids outside the vocabulary [0, {vocab_size}): {bad[:8].tolist()}; "
             "pass ids the model can emit (for a VLA, its action token ids)"
         )
+
+
+# --------------------------------------------------------------------------------------------------
+# between passes: better guesses for the still-open positions
+# --------------------------------------------------------------------------------------------------
+
+
+class Refiner(Protocol):
+    """Rewrites the guesses for the open positions between two passes (Jacobi keeps the model's outputs).
+
+    ``sequence`` ends with the last committed token; ``block[:, j]`` is the current guess for the
+    token ``j`` places after it; ``changed`` marks the guesses the last pass changed (the unsettled
+    ones). Any guess is safe: the output stays the greedy one, only the number of passes moves.
+    """
+
+    def __call__(
+        self, sequence: torch.LongTensor, prompt_length: int, block: torch.LongTensor, changed: torch.BoolTensor
+    ) -> torch.LongTensor: ...
+
+
+def _generated_rows(sequence: torch.LongTensor, prompt_length: int) -> list[list[int]]:
+    return sequence[:, prompt_length:].tolist()
+
+
+class NgramPool:
+    """Lookahead-style n-gram memory: continuations seen in earlier outputs and Jacobi trajectories.
+
+    Keys are the last ``key_length`` tokens, and with ``positional=True`` also the index of the next
+    generated token: in an action chunk position ``p`` is always dimension ``p mod D`` of step
+    ``p // D``, so "what followed these tokens at this place last time" is a sharp guess. As a
+    ``Refiner`` it replaces the unsettled guesses (``only_changed``) or all of them with the most
+    recent continuation of the committed tokens; ``observe`` adds a generated sequence (the policy
+    calls it with each chunk it decodes, so a pool lives across calls), and ``trajectories=True``
+    also adds each Jacobi pass's outputs, as lookahead decoding does.
+    """
+
+    def __init__(
+        self, key_length: int = 2, positional: bool = True, only_changed: bool = True, trajectories: bool = False
+    ) -> None:
+        if key_length < 1:
+            raise ValueError(f"key_length must be >= 1, got {key_length}")
+        self.key_length = key_length
+        self.positional = positional
+        self.only_changed = only_changed
+        self.trajectories = trajectories
+        self.table: dict[tuple, list[int]] = {}
+
+    def _key(self, generated: Sequence[int], position: int) -> tuple | None:
+        if position < self.key_length:
+            return None
+        context = tuple(generated[position - self.key_length : position])
+        return (position, context) if self.positional else context
+
+    def observe(self, generated: Sequence[int]) -> None:
+        """Remember, for every position, what followed its key in ``generated`` (newest wins)."""
+        generated = [int(t) for t in generated]
+        for position in range(self.key_length, len(generated)):
+            self.table[self._key(generated, position)] = generated[position:]
+
+    def propose(self, generated: Sequence[int], n: int) -> list[int]:
+        """Up to ``n`` guessed tokens to follow ``generated`` (empty when its key was never seen)."""
+        key = self._key(generated, len(generated))
+        return [] if key is None else self.table.get(key, [])[:n]
+
+    def __call__(
+        self, sequence: torch.LongTensor, prompt_length: int, block: torch.LongTensor, changed: torch.BoolTensor
+    ) -> torch.LongTensor:
+        out = block.clone()
+        for row, generated in enumerate(_generated_rows(sequence, prompt_length)):
+            proposal = self.propose(generated, block.shape[1])
+            if proposal:
+                width = len(proposal)
+                guess = torch.as_tensor(proposal, dtype=block.dtype, device=block.device)
+                use = changed[row, :width] if self.only_changed else torch.ones_like(changed[row, :width])
+                out[row, :width] = torch.where(use, guess, block[row, :width])
+            if self.trajectories:  # what Jacobi proposed here may be right elsewhere later
+                self.observe(generated + block[row].tolist())
+        return out
+
+
+class StepExtrapolation:
+    """Smooth-motion guesses for an action chunk: each unsettled token continues its own dimension.
+
+    The token of dimension ``d`` at step ``k`` is guessed as ``2 * y[k-1, d] - y[k-2, d]`` (or
+    ``y[k-1, d]`` with ``order=0``), clipped to the action ids, from the latest known values
+    (committed tokens, then the current guesses, left to right); the end position gets the end
+    token. Only for chunks laid out as ``m * D`` action tokens and an end token.
+    """
+
+    def __init__(
+        self, action_dim: int, n_action_tokens: int, action_ids: tuple[int, int], end_token_id: int, order: int = 1
+    ) -> None:
+        if order not in (0, 1):
+            raise ValueError(f"order must be 0 (repeat the last step) or 1 (linear), got {order}")
+        self.action_dim = action_dim
+        self.n_action_tokens = n_action_tokens
+        self.low, self.high = action_ids
+        self.end_token_id = end_token_id
+        self.order = order
+
+    def guess_at(self, known: list[int], position: int) -> int | None:
+        if position == self.n_action_tokens:
+            return self.end_token_id
+        if position > self.n_action_tokens or position < self.action_dim:
+            return None
+        last = known[position - self.action_dim]
+        if not self.low <= last <= self.high:
+            return None
+        before = known[position - 2 * self.action_dim] if position >= 2 * self.action_dim else last
+        value = last if self.order == 0 or not self.low <= before <= self.high else 2 * last - before
+        return min(max(value, self.low), self.high)
+
+    def __call__(
+        self, sequence: torch.LongTensor, prompt_length: int, block: torch.LongTensor, changed: torch.BoolTensor
+    ) -> torch.LongTensor:
+        out = block.clone()
+        rows = out.tolist()
+        for row, generated in enumerate(_generated_rows(sequence, prompt_length)):
+            known = generated + rows[row]
+            for j in range(block.shape[1]):
+                if changed[row, j]:
+                    value = self.guess_at(known, len(generated) + j)
+                    if value is not None:
+                        known[len(generated) + j] = value
+            out[row] = torch.as_tensor(known[len(generated) :], dtype=block.dtype)
+        return out

@@ -21,7 +21,8 @@ from transformers.generation.stopping_criteria import StoppingCriteriaList
 from .cache import cache_length, prepare_for_rollback, rollback
 from .compat import cache_key, extend_kwargs, output_cache, prefill, window_inputs
 from .fixed_point import Output, accepted_length, emit_first, solve_blocks
-from .guesses import InitialGuess, InitSpec, make_initial_guess
+from .guesses import InitialGuess, InitSpec, Refiner, make_initial_guess
+from .sampling import add_sampling_noise
 from .stats import JacobiDecoderOnlyOutput, JacobiStats, remember
 
 __all__ = [
@@ -29,6 +30,7 @@ __all__ = [
     "accepted_length",
     "check_horizon",
     "check_generation_config",
+    "decode_blocks",
     "finish",
     "JACOBI_KWARGS",
     "JacobiOptions",
@@ -47,16 +49,11 @@ def check_horizon(horizon: Any, max_new_tokens: int) -> int:
 
 
 def check_generation_config(generation_config: Any) -> None:
-    """Reject settings that Jacobi decoding cannot reproduce exactly."""
+    """Reject settings that Jacobi decoding cannot reproduce exactly (sampling it can: see ``sampling``)."""
     if getattr(generation_config, "num_beams", 1) not in (None, 1):
         raise ValueError(
             f"decoding='jacobi' reproduces greedy search; num_beams={generation_config.num_beams} is beam search. "
             "Set num_beams=1 or use decoding='autoregressive'."
-        )
-    if getattr(generation_config, "do_sample", False):
-        raise ValueError(
-            "decoding='jacobi' is greedy: do_sample=True is not supported yet. Pass do_sample=False "
-            "or use decoding='autoregressive' for sampling."
         )
     if getattr(generation_config, "prompt_lookup_num_tokens", None) is not None:
         raise ValueError(
@@ -76,6 +73,7 @@ class JacobiOptions:
     init_token_ids: Sequence[int] | torch.Tensor | None = None
     seed: int | None = None
     generator: torch.Generator | None = None
+    refine: Refiner | None = None
 
     @classmethod
     def pop_from(cls, kwargs: dict) -> JacobiOptions:
@@ -128,6 +126,7 @@ def jacobi_generate(
     init_token_ids: Sequence[int] | torch.Tensor | None = None,
     seed: int | None = None,
     generator: torch.Generator | None = None,
+    refine: Refiner | None = None,
     **model_kwargs: Any,
 ) -> JacobiDecoderOnlyOutput | torch.LongTensor:
     """Greedy decoding by Jacobi iteration; pass as ``model.generate(..., custom_generate=jacobi_generate)``.
@@ -135,12 +134,16 @@ def jacobi_generate(
     horizon: block size n (default: all new tokens in one block). init: "random" (uniform over
     ``init_token_ids``, default the whole vocabulary), "pad", "repeat", a LongTensor of guesses per
     generated position (warm start) or a callable ``fn(sequence, n)``. seed / generator make the
-    random guesses reproducible; they never change the output, only the number of passes.
+    random guesses reproducible; they never change the output, only the number of passes. refine:
+    a ``guesses.Refiner`` (e.g. ``NgramPool``, ``StepExtrapolation``) that rewrites the open guesses
+    between passes. With ``do_sample=True`` the output is the sample AR decoding draws with the same
+    per-position noise (seeded by ``seed``; see ``sampling``).
     """
     start = time.perf_counter()
     generation_config = generation_config if generation_config is not None else model.generation_config
     check_generation_config(generation_config)
     logits_processor = logits_processor if logits_processor is not None else LogitsProcessorList()
+    logits_processor = add_sampling_noise(logits_processor, generation_config, input_ids.shape[1], seed)
     stopping_criteria = stopping_criteria if stopping_criteria is not None else StoppingCriteriaList()
     key = cache_key(model_kwargs)
     if model_kwargs.get(key) is None:
@@ -160,12 +163,39 @@ def jacobi_generate(
     del outputs
     stats.prefill_time_s = time.perf_counter() - start
 
-    options = JacobiOptions(horizon, init, init_token_ids, seed, generator)
-    guess = options.guess(vocab_size, generation_config)
-    horizon = rollback_horizon(model_kwargs[key], past + out.remaining + horizon + 1, horizon, stats)
+    options = JacobiOptions(horizon, init, init_token_ids, seed, generator, refine)
     blocks = _ForwardBlocks(model, key, model_kwargs)
-    solve_blocks(out, blocks, past=past, horizon=horizon, guess=guess, logits_processor=logits_processor, stats=stats)
+    decode_blocks(out, blocks, options, stats, vocab_size, generation_config, logits_processor, past, blocks.cache)
     return finish(model, out, blocks.cache, key, stats, start, generation_config)
+
+
+def decode_blocks(
+    out: Output,
+    blocks: Any,
+    options: JacobiOptions,
+    stats: JacobiStats,
+    vocab_size: int,
+    generation_config: Any,
+    logits_processor: LogitsProcessorList,
+    past: int,
+    cache: Any = None,
+) -> None:
+    """Everything after the prefill, the same for every driver: the initial guess, the check that the
+    cache can roll back (``cache``; None skips it) and the fixed-point loop at ``stats.horizon``."""
+    guess = options.guess(vocab_size, generation_config)
+    horizon = stats.horizon
+    if cache is not None:
+        horizon = rollback_horizon(cache, past + out.remaining + horizon + 1, horizon, stats)
+    solve_blocks(
+        out,
+        blocks,
+        past=past,
+        horizon=horizon,
+        guess=guess,
+        logits_processor=logits_processor,
+        stats=stats,
+        refine=options.refine,
+    )
 
 
 def rollback_horizon(cache: Any, max_length: int, horizon: int, stats: JacobiStats) -> int:

@@ -24,8 +24,9 @@ import torch
 
 from .cache import cache_length, rollback
 from .compat import forward_cache_key, greedy_setup, output_cache, supports_custom_generate
-from .fixed_point import Output, emit_first, solve_blocks
-from .jacobi import JacobiOptions, check_generation_config, check_horizon, finish, rollback_horizon
+from .fixed_point import Output, emit_first
+from .jacobi import JacobiOptions, check_generation_config, check_horizon, decode_blocks, finish
+from .sampling import add_sampling_noise
 from .stats import JacobiDecoderOnlyOutput, JacobiStats
 
 __all__ = [
@@ -163,6 +164,7 @@ def language_model_generate(model: Any, *args: Any, **kwargs: Any) -> JacobiDeco
     input_ids = _check_input_ids(args, kwargs)
     config, processors, criteria, model_kwargs = greedy_setup(model, input_ids, kwargs)
     check_generation_config(config)
+    processors = add_sampling_noise(processors, config, input_ids.shape[1], options.seed)
     if config.use_cache is False or model_kwargs.pop("use_cache", True) is False:
         raise ValueError("decoding='jacobi' needs a KV cache: call generate with use_cache=True (the default)")
     model._validate_model_kwargs(dict(model_kwargs))
@@ -181,8 +183,6 @@ def language_model_generate(model: Any, *args: Any, **kwargs: Any) -> JacobiDeco
     del outputs
     stats.prefill_time_s = time.perf_counter() - start
 
-    guess = options.guess(vocab_size, config)
-    horizon = rollback_horizon(cache, past + out.remaining + horizon + 1, horizon, stats)
     blocks = LanguageModelBlocks(model.language_model, cache)
-    solve_blocks(out, blocks, past=past, horizon=horizon, guess=guess, logits_processor=processors, stats=stats)
+    decode_blocks(out, blocks, options, stats, vocab_size, config, processors, past, cache)
     return finish(model, out, blocks.cache, "past_key_values", stats, start, config)

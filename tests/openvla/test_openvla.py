@@ -211,7 +211,6 @@ def test_plain_models_on_a_release_without_custom_generate_get_a_clear_error():
     [
         ({"horizon": 0}, "horizon must be >= 1"),
         ({"horizon": 2.5}, "positive integer"),
-        ({"do_sample": True}, "do_sample=True is not supported"),
         ({"num_beams": 2}, "beam search"),
         ({"use_cache": False}, "needs a KV cache"),
         ({"init": "bogus"}, "unknown init"),
@@ -237,3 +236,20 @@ def test_batches_and_padding_are_refused_clearly():
         jacobi_ids(m, inputs, 7, attention_mask=padded)
     with pytest.raises(ValueError, match="attention_mask has shape"):
         jacobi_ids(m, inputs, 7, attention_mask=torch.ones(1, 3, dtype=torch.long))
+
+
+@pytest.mark.parametrize("horizon", [3, None])
+def test_sampling_equals_the_ar_sample_with_the_same_noise(horizon):
+    """do_sample=True: Jacobi draws the sample greedy AR draws over the same per-position noise."""
+    m, differs, other_seed = vla(), 0, 0
+    for seed in SEEDS:
+        inputs = prompt(seed)
+        ids, pixels = with_empty_token(inputs), inputs["pixel_values"]
+        noise = pg.sampling_processors(seed, ids.shape[1], temperature=1.5, top_k=50)
+        ar = m.generate(ids, pixel_values=pixels, max_new_tokens=7, do_sample=False, logits_processor=noise)
+        warp = {"max_new_tokens": 7, "do_sample": True, "temperature": 1.5, "top_k": 50, "decoding": "jacobi"}
+        sample = m.generate(ids, pixel_values=pixels, horizon=horizon, seed=seed, **warp)
+        assert torch.equal(sample, ar)
+        differs += not torch.equal(sample, greedy_ids(m, inputs, 7))
+        other_seed += not torch.equal(sample, m.generate(ids, pixel_values=pixels, seed=seed + 1, **warp))
+    assert differs and other_seed  # it really samples, and the noise decides the sample

@@ -14,7 +14,7 @@ from .machine import machine_info
 
 __all__ = ["SUBCOMMANDS", "machine_info", "main"]
 
-SUBCOMMANDS = ("vla", "scaling", "model")
+SUBCOMMANDS = ("vla", "scaling", "model", "pi0_fast")
 
 
 def main(argv: Sequence[str] | None = None) -> object:
@@ -25,6 +25,8 @@ def main(argv: Sequence[str] | None = None) -> object:
         from .scaling import main as run
     elif command == "model":
         from .generic import main as run
+    elif command == "pi0_fast":
+        from .pi0_fast import main as run
     else:
         from .vla import main as run
     return run(argv)

@@ -15,7 +15,7 @@ import torch
 
 __all__ = ["Context", "Decoder", "Greedy", "Jacobi", "PromptLookup", "Assisted", "JACOBI_INITS"]
 
-JACOBI_INITS = ("random", "pad", "repeat", "warm_start")
+JACOBI_INITS = ("random", "pad", "repeat", "warm_start", "warm_start_extrapolate")
 
 
 @dataclass
@@ -23,7 +23,7 @@ class Context:
     """Per-observation inputs beside the prompt."""
 
     action_token_ids: torch.LongTensor
-    warm_start: torch.LongTensor | None = None  # guesses [1, m * D + 1] from the previous chunk
+    warm_starts: dict[str, torch.LongTensor] = field(default_factory=dict)  # init name -> guesses [1, m*D+1]
     seed: int = 0
 
 
@@ -63,12 +63,16 @@ class Greedy:
 class Jacobi:
     """PD-VLA: blocks of ``horizon`` tokens solved by fixed-point iteration from the initial guess ``init``.
 
-    ``warm_start`` guesses the previous chunk shifted by the executed steps; where there is no
-    previous chunk (an episode's first call) it falls back to random action tokens, as the policy does.
+    ``warm_start`` guesses the previous chunk shifted by the executed steps (``warm_start_extrapolate``:
+    the new steps continue its motion); where there is no previous chunk (an episode's first call)
+    it falls back to random action tokens, as the policy does. ``refine`` (a ``guesses.Refiner``,
+    named ``refine_name``) rewrites the open guesses between passes.
     """
 
     horizon: int
     init: str = "random"
+    refine: Any = field(default=None, compare=False, repr=False)
+    refine_name: str = "-"
     method: str = field(default="jacobi", init=False)
 
     def __post_init__(self) -> None:
@@ -79,19 +83,21 @@ class Jacobi:
 
     @property
     def label(self) -> str:
-        return f"Jacobi n={self.horizon} {self.init}"
+        refine = "" if self.refine is None else f" + {self.refine_name}"
+        return f"Jacobi n={self.horizon} {self.init}{refine}"
 
     def kwargs(self, context: Context) -> dict[str, Any]:
         init: Any = self.init
-        if self.init == "warm_start":
-            init = context.warm_start if context.warm_start is not None else "random"
-        return {
+        if self.init.startswith("warm_start"):
+            init = context.warm_starts.get(self.init, "random")
+        options = {
             "decoding": "jacobi",
             "horizon": self.horizon,
             "init": init,
             "init_token_ids": context.action_token_ids,
             "seed": context.seed,
         }
+        return options if self.refine is None else {**options, "refine": self.refine}
 
     def draft_model(self) -> Any:
         return None

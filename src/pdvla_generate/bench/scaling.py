@@ -71,14 +71,21 @@ def chunk_cost(pass_windows: Mapping[str | int, float], cost: Mapping[int, float
 
 
 def projected_speedups(records: Sequence[dict[str, Any]], cost: Mapping[int, float]) -> dict[str, float]:
-    """AR's decoding cost over each Jacobi setting's, for one pass-cost curve (label -> speed-up)."""
+    """AR's decoding cost over each Jacobi setting's, for one pass-cost curve (label -> speed-up).
+
+    Each model variant is compared with its own AR record; non-base variants get ``[variant]`` in the label.
+    """
     decoders = ("autoregressive", "jacobi")
-    by_method = {r["label"]: r for r in records if r.get("pass_windows") and r["method"] in decoders}
-    ar = by_method.get("AR")
-    if ar is None:
-        raise ValueError("the decoding-speed records hold no AR record to compare with")
-    ar_cost = chunk_cost(ar["pass_windows"], cost)
-    return {label: ar_cost / chunk_cost(r["pass_windows"], cost) for label, r in by_method.items()}
+    out: dict[str, float] = {}
+    for variant in dict.fromkeys(r.get("model_variant", "base") for r in records):
+        rows = [r for r in records if r.get("model_variant", "base") == variant]
+        by_label = {r["label"]: r for r in rows if r.get("pass_windows") and r["method"] in decoders}
+        if "AR" not in by_label:
+            raise ValueError(f"the decoding-speed records of variant {variant!r} hold no AR record to compare with")
+        ar_cost = chunk_cost(by_label["AR"]["pass_windows"], cost)
+        suffix = "" if variant == "base" else f" [{variant}]"
+        out.update({label + suffix: ar_cost / chunk_cost(r["pass_windows"], cost) for label, r in by_label.items()})
+    return out
 
 
 @dataclass(frozen=True)

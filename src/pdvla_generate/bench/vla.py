@@ -12,6 +12,7 @@ steps a policy executes between calls (``--executed``, default the whole chunk).
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 from collections import Counter
 from collections.abc import Sequence
@@ -23,13 +24,14 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from ..guesses import NgramPool, StepExtrapolation
 from ..io import atomic_write_json, atomic_write_text
-from ..vla.modeling_vla import VLAPolicy, _ForwardClock, warm_start_ids
+from ..vla.modeling_vla import VLAPolicy, _ForwardClock, shifted_chunk, warm_start_ids
 from .machine import machine_info, timed
 from .methods import Assisted, Context, Decoder, Greedy, Jacobi, PromptLookup
 from .scaling import window_sizes
 
-__all__ = ["Observation", "Trial", "load_policy", "replay_observations", "run", "summarise", "main"]
+__all__ = ["Observation", "Trial", "load_policy", "replay_observations", "run", "summarise", "warm_starts", "main"]
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 SHIPPED = REPO_ROOT / "checkpoints" / "so101_pdvla"
@@ -132,16 +134,20 @@ def check_draft(policy: VLAPolicy, draft: VLAPolicy) -> None:
             )
 
 
-def warm_start_guess(policy: VLAPolicy, previous: list[int], executed: int) -> torch.LongTensor | None:
-    """The previous chunk's tokens shifted by ``executed`` steps (its last action repeated), or None."""
+def warm_starts(policy: VLAPolicy, previous: list[int], executed: int) -> dict[str, torch.LongTensor]:
+    """Guesses from the previous chunk's tokens shifted by ``executed`` steps, per warm-start init
+    (``warm_start``: new steps hold the last action; ``warm_start_extrapolate``: they continue it);
+    empty when the previous chunk was malformed."""
+    actions, valid, _ = policy.decode_tokens(np.asarray([previous], dtype=np.int64))
+    if not valid.all():
+        return {}
     fmt = policy.chunk_format
-    if len(previous) < fmt.n_action_tokens:
-        return None
-    body = np.asarray(previous[: fmt.n_action_tokens], dtype=np.int64).reshape(1, fmt.chunk_size, fmt.action_dim)
-    tail = body[:, executed:] if executed < fmt.chunk_size else body[:, -1:]
-    if not policy.action_tokenizer.is_action_id(tail).all():
-        return None
-    return torch.as_tensor(warm_start_ids(tail, fmt.chunk_size, fmt.end_token_id), dtype=torch.long)
+    guesses = {}
+    for init, extrapolate in (("warm_start", False), ("warm_start_extrapolate", True)):
+        chunk = shifted_chunk(actions, executed, extrapolate=extrapolate)
+        ids = warm_start_ids(policy.encode_actions(chunk), fmt.chunk_size, fmt.end_token_id)
+        guesses[init] = torch.as_tensor(ids, dtype=torch.long)
+    return guesses
 
 
 # --------------------------------------------------------------------------------------------------
@@ -154,6 +160,8 @@ def run_trial(policy: VLAPolicy, inputs: dict[str, torch.Tensor], decoder: Decod
     prompt_length = inputs["input_ids"].shape[1]
     n_tokens = policy.chunk_format.n_action_tokens + 1
     kwargs = dict(max_new_tokens=n_tokens, do_sample=False, return_dict_in_generate=True, **decoder.kwargs(context))
+    if hasattr(kwargs.get("refine"), "observe"):  # every trial starts from the same memory
+        kwargs["refine"] = copy.deepcopy(kwargs["refine"])
     draft = decoder.draft_model()
 
     def chunk() -> tuple[Any, np.ndarray]:
@@ -205,7 +213,7 @@ def run(
             batch = policy.processor([obs.images], [obs.instruction], None if obs.state is None else obs.state[None])
             inputs = {k: batch[k].to(device) for k in ("input_ids", "attention_mask")}
             inputs["pixel_values"] = batch["pixel_values"].to(device=device, dtype=dtype)
-            warm = warm_start_guess(policy, previous[1], executed) if previous and previous[0] == obs.episode else None
+            warm = warm_starts(policy, previous[1], executed) if previous and previous[0] == obs.episode else {}
             context = Context(action_ids, warm, seed=index)
             if index < warmup:
                 for decoder in decoders:
@@ -215,6 +223,9 @@ def run(
                     results.trials[decoder.label].append(run_trial(policy, inputs, decoder, context))
                     bar.update()
             previous = (obs.episode, results.trials["AR"][-1].tokens)
+            for decoder in decoders:  # n-gram pools remember each chunk, as a policy's pool would
+                if hasattr(getattr(decoder, "refine", None), "observe"):
+                    decoder.refine.observe(previous[1])
     return results
 
 
@@ -233,6 +244,8 @@ def _spread(values: Sequence[float]) -> dict[str, float]:
 
 
 def _options(decoder: Decoder) -> str:
+    if isinstance(decoder, Jacobi):
+        return "-" if decoder.refine is None else f"refine={decoder.refine_name}"
     if isinstance(decoder, PromptLookup):
         return f"num_tokens={decoder.num_tokens},max_ngram={decoder.max_ngram}"
     if isinstance(decoder, Assisted):
@@ -240,7 +253,7 @@ def _options(decoder: Decoder) -> str:
     return "-"
 
 
-def summarise(results: Results, executed: int, repeats: int) -> list[dict[str, Any]]:
+def summarise(results: Results, executed: int, repeats: int, variant: str = "base") -> list[dict[str, Any]]:
     """One contract record per decoder (see the benchmarks issue): speed spread, passes, Hz, exactness."""
     ar = results.trials["AR"]
     ar_ms = 1000.0 * statistics.median(t.seconds for t in ar)
@@ -254,7 +267,7 @@ def summarise(results: Results, executed: int, repeats: int) -> list[dict[str, A
         records.append(
             {
                 "policy": POLICY_NAME,
-                "model_variant": "base",
+                "model_variant": variant,
                 "method": decoder.method,
                 "horizon": decoder.horizon,
                 "init": decoder.init,
@@ -281,9 +294,10 @@ def summarise(results: Results, executed: int, repeats: int) -> list[dict[str, A
     return records
 
 
-def ours(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The small VLA's records (the results file may also hold other policies', e.g. pi0_fast)."""
-    return [r for r in records if r.get("policy", POLICY_NAME) == POLICY_NAME]
+def ours(records: Sequence[dict[str, Any]], variant: str | None = None) -> list[dict[str, Any]]:
+    """The small VLA's records, of one model variant if given (the file may hold pi0_fast's too)."""
+    mine = [r for r in records if r.get("policy", POLICY_NAME) == POLICY_NAME]
+    return [r for r in mine if variant is None or r.get("model_variant", "base") == variant]
 
 
 def _exact(record: dict[str, Any]) -> str:
@@ -323,22 +337,25 @@ def horizon_table(records: Sequence[dict[str, Any]], init: str = "random") -> st
     return head + body
 
 
-def write_report(report: dict[str, Any], out: Path) -> list[Path]:
-    """JSON, Markdown and the two PNGs, each written atomically; records of other policies are kept."""
+def write_report(report: dict[str, Any], out: Path, variant: str = "base") -> list[Path]:
+    """JSON, Markdown and the two PNGs, each written atomically. The file's records of other policies
+    and other model variants are kept; the Markdown has one section per variant."""
     from .plots import plot_decoding_speed
 
     if out.exists():
         import json
 
-        kept = [r for r in json.loads(out.read_text()).get("runs", []) if r.get("policy") not in (None, POLICY_NAME)]
-        report["runs"] = [*report["runs"], *kept]
+        previous = json.loads(out.read_text()).get("runs", [])
+        report["runs"] = [*report["runs"], *(r for r in previous if not ours([r], variant))]
     paths = [atomic_write_json(out, report)]
-    text = (
-        f"Machine: {report['machine']}\n\nModel: {report['model']}\n\n{markdown_table(report['runs'])}\n"
-        f"Decoding horizon (init=random, as in the paper):\n\n{horizon_table(report['runs'])}"
-    )
+    text = f"Machine: {report['machine']}\n\nModel: {report['model']}\n"
+    for name in dict.fromkeys(r.get("model_variant", "base") for r in ours(report["runs"])):
+        rows = ours(report["runs"], name)
+        text += f"\n## model_variant = {name}\n\n{markdown_table(rows)}\n"
+        text += f"Decoding horizon (init=random, as in the paper):\n\n{horizon_table(rows)}"
     paths.append(atomic_write_text(out.with_suffix(".md"), text))
-    paths += plot_decoding_speed(ours(report["runs"]), out.parent, out.stem)
+    stem = out.stem if variant == "base" else f"{out.stem}_{variant}"
+    paths += plot_decoding_speed(ours(report["runs"], variant), out.parent, stem)
     return paths
 
 
@@ -351,6 +368,31 @@ def _int_list(text: str, policy: VLAPolicy) -> list[int]:
         raise SystemExit(f"--horizons {text!r}: give integers or D / l, comma-separated") from err
 
 
+def make_refiner(name: str, policy: VLAPolicy) -> Any:
+    """A ``guesses.Refiner`` by name: ngram / ngram_traj (lookahead-style pools), extrapolate / hold."""
+    fmt, tok = policy.chunk_format, policy.action_tokenizer
+    ids = (int(tok.first_action_id), int(tok.vocab_size - 1))
+    makers = {
+        "ngram": lambda: NgramPool(key_length=2),
+        "ngram_traj": lambda: NgramPool(key_length=2, trajectories=True),
+        "extrapolate": lambda: StepExtrapolation(fmt.action_dim, fmt.n_action_tokens, ids, fmt.end_token_id, 1),
+        "hold": lambda: StepExtrapolation(fmt.action_dim, fmt.n_action_tokens, ids, fmt.end_token_id, 0),
+    }
+    if name not in makers:
+        raise SystemExit(f"unknown refiner {name!r}: use one of {sorted(makers)}")
+    return makers[name]()
+
+
+def variants(text: str, policy: VLAPolicy, horizon: int) -> list[Jacobi]:
+    """``init[+refiner]`` items (e.g. ``warm_start+ngram``) as Jacobi decoders of one horizon."""
+    out = []
+    for item in (v for v in text.split(",") if v):
+        init, _, refine = item.partition("+")
+        refiner = make_refiner(refine, policy) if refine else None
+        out.append(Jacobi(horizon, init, refine=refiner, refine_name=refine or "-"))
+    return out
+
+
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="pdvla bench", description=__doc__)
     p.add_argument("--policy", type=Path, default=SHIPPED, help="VLAPolicy folder or LeRobot pdvla checkpoint")
@@ -359,11 +401,17 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-draft", action="store_true", help="skip assisted generation")
     p.add_argument("--horizons", default="D,16,l", help="Jacobi block sizes; D and l name the paper's {7, 37}")
     p.add_argument("--inits", default="random,pad,warm_start", help="Jacobi initial guesses")
+    p.add_argument(
+        "--variants",
+        default="warm_start_extrapolate,warm_start+ngram,warm_start+extrapolate,random+ngram,random+extrapolate",
+        help="more Jacobi decoders at horizon l: init[+refiner], refiners ngram, ngram_traj, extrapolate, hold",
+    )
     p.add_argument("--prompt-lookup", type=int, default=10, help="prompt_lookup_num_tokens (0 skips it)")
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--per-episode", type=int, default=6, help="query frames per episode")
     p.add_argument("--executed", type=int, default=None, help="steps executed between calls (default: the chunk)")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--model-variant", default="base", help='"base", or "distilled" for a consistency-distilled policy')
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/decoding_speed.json"))
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
@@ -378,6 +426,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         raise SystemExit(f"--executed must be within 1..{m} (the chunk size), got {executed}")
     inits = [init for init in args.inits.split(",") if init]
     decoders: list[Decoder] = [Jacobi(h, init) for h in _int_list(args.horizons, policy) for init in inits]
+    decoders += variants(args.variants, policy, policy.chunk_format.n_action_tokens + 1)
     if args.prompt_lookup:
         decoders.append(PromptLookup(args.prompt_lookup))
     draft_info = None
@@ -393,7 +442,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     if not observations:
         raise SystemExit(f"--dataset {args.dataset} gave no observations")
     results = run(policy, observations, decoders, args.repeats, executed, progress=not args.no_progress)
-    records = summarise(results, executed, args.repeats)
+    records = [
+        {**r, "model_path": str(args.policy)} for r in summarise(results, executed, args.repeats, args.model_variant)
+    ]
     report = {
         "machine": machine_info(),
         "model": {
@@ -405,7 +456,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         "dataset": {"path": str(args.dataset), "observations": len(observations), "executed_steps": executed},
         "runs": records,
     }
-    write_report(report, args.out)
+    write_report(report, args.out, args.model_variant)
     print(markdown_table(records))
     print(horizon_table(records))
     return records

@@ -17,9 +17,10 @@ from lerobot.optim.optimizers import AdamWConfig
 from ..api import DECODINGS
 from ..vla.configuration_vla import VLAConfig
 
-__all__ = ["INITS", "PDVLAConfig"]
+__all__ = ["INITS", "REFINERS", "PDVLAConfig"]
 
-INITS = ("random", "pad", "repeat", "warm_start")
+INITS = ("random", "pad", "repeat", "warm_start", "warm_start_extrapolate")
+REFINERS = ("none", "ngram")
 
 
 @PreTrainedConfig.register_subclass("pdvla")
@@ -30,7 +31,11 @@ class PDVLAConfig(PreTrainedConfig):
     decoding: "jacobi" (parallel fixed-point decoding, same actions as greedy AR) or "autoregressive".
     horizon: Jacobi block size (None: the whole chunk, ``chunk_size * action_dim + 1`` tokens).
     init: Jacobi's initial guess: "random" action tokens (the paper), "pad", "repeat", or
-    "warm_start" (the previous chunk's unexecuted actions, shifted; the first chunk uses "random").
+    "warm_start" (the previous chunk's unexecuted actions, shifted, its last action held for the new
+    steps; the first chunk uses "random"), "warm_start_extrapolate" (the new steps continue the
+    previous chunk's last motion linearly).
+    refine: "ngram" keeps a pool of the chunks the policy decoded (kept across episodes) and guesses the
+    open tokens between Jacobi passes from it (``guesses.NgramPool``); "none" keeps Jacobi's own.
     on_malformed: what a chunk that breaks the action grammar does; the fallback rows are logged.
     """
 
@@ -40,6 +45,7 @@ class PDVLAConfig(PreTrainedConfig):
     decoding: str = "jacobi"
     horizon: int | None = None
     init: str = "random"
+    refine: str = "none"
     on_malformed: str = "constrained"  # re-decode a malformed chunk under the action grammar ("raise": error)
     instruction: str = ""  # used when a batch carries no "task"
     n_bins: int = 256
@@ -77,6 +83,8 @@ class PDVLAConfig(PreTrainedConfig):
             raise ValueError(f"decoding must be one of {DECODINGS}, got {self.decoding!r}")
         if self.init not in INITS:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
+        if self.refine not in REFINERS:
+            raise ValueError(f"refine must be one of {REFINERS}, got {self.refine!r}")
         if not 1 <= self.n_action_steps <= self.chunk_size:
             raise ValueError(f"need 1 <= n_action_steps <= chunk_size, got {self.n_action_steps}, {self.chunk_size}")
         if self.n_obs_steps != 1:

@@ -20,7 +20,8 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor
 
 from ..actions import ActionNormalizer
-from ..vla.modeling_vla import VLAPolicy
+from ..guesses import NgramPool
+from ..vla.modeling_vla import VLAPolicy, shifted_chunk
 from ..vla.train_vla import TrainingCollator, VLASample, action_loss
 from .configuration_pdvla import PDVLAConfig
 
@@ -82,6 +83,17 @@ class PDVLAPolicy(PreTrainedPolicy):
         self._previous: np.ndarray | None = None
         self.decode_log: list[dict[str, Any]] = []
 
+    def forget(self) -> None:
+        """Drop the n-gram memory too (``reset`` keeps it across episodes, as a deployed policy would)."""
+        self._pool = None
+
+    def _refiner(self) -> NgramPool | None:
+        if self.config.refine != "ngram" or self.config.decoding != "jacobi":
+            return None
+        if getattr(self, "_pool", None) is None:
+            self._pool = NgramPool()
+        return self._pool
+
     def _samples(self, batch: Mapping[str, Any], actions: Tensor | None = None) -> list[VLASample]:
         """Per-row images (CHW float tensors), instruction, concatenated state and (for training) chunk."""
         size = len(batch[self.config.camera_keys[0]])
@@ -104,17 +116,17 @@ class PDVLAPolicy(PreTrainedPolicy):
         return loss, {"token_accuracy": float(accuracy)}
 
     def _warm_start(self) -> np.ndarray | None:
-        """The previous chunk's unexecuted actions, or its last action when it was executed in full."""
-        if self.config.init != "warm_start" or self._previous is None:
+        """The previous chunk shifted by the executed steps, the new steps held or extrapolated."""
+        if not self.config.init.startswith("warm_start") or self._previous is None:
             return None
-        tail = self._previous[:, self.config.n_action_steps :]
-        return tail if tail.shape[1] else self._previous[:, -1:]
+        extrapolate = self.config.init == "warm_start_extrapolate"
+        return shifted_chunk(self._previous, self.config.n_action_steps, extrapolate=extrapolate)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """Action chunks ``[B, chunk_size, action_dim]`` in the dataset's units."""
         samples = self._samples(batch)
-        init = "random" if self.config.init == "warm_start" else self.config.init
+        init = "random" if self.config.init.startswith("warm_start") else self.config.init
         actions, stats = self.vla.predict_action_chunks(
             [s.images for s in samples],
             [s.instruction for s in samples],
@@ -125,7 +137,11 @@ class PDVLAPolicy(PreTrainedPolicy):
             warm_start=self._warm_start(),
             seed=self.config.seed,
             on_malformed=self.config.on_malformed,
+            refine=self._refiner(),
         )
+        if self._refiner() is not None:
+            for row in stats["token_ids"]:
+                self._pool.observe(row.tolist())
         self._previous = actions
         self.decode_log.append({k: v for k, v in stats.items() if not isinstance(v, np.ndarray)})
         device = batch[self.config.camera_keys[0]].device

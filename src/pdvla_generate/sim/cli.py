@@ -1,7 +1,8 @@
-"""``pdvla sim {record,train,eval,demo}``: demonstrations, training and AR-vs-Jacobi evaluation in MuJoCo.
+"""``pdvla sim {record,train,distill,eval,demo}``: demonstrations, training and AR-vs-Jacobi evaluation in MuJoCo.
 
     pdvla sim record --env so101 --episodes 400 --out data/so101_pick_place
     pdvla sim train --dataset data/so101_pick_place --out runs/so101 --steps 3000
+    pdvla sim distill --policy runs/so101/lerobot --dataset data/so101_pick_place --out runs/so101_distill
     pdvla sim eval --run so101=runs/so101/lerobot --run aloha=runs/aloha/lerobot --episodes 50
     pdvla sim demo          # the shipped checkpoint, a few episodes per setting, prints the table
 
@@ -154,6 +155,21 @@ def train_command(args: argparse.Namespace) -> None:
     print(f"LeRobot checkpoint: {folder}  (lerobot-eval --policy.path={folder} --env.type=<so101|aloha>_pdvla)")
 
 
+def distill_command(args: argparse.Namespace) -> None:
+    """Consistency distillation of a trained policy on its own Jacobi trajectories, exported like train."""
+    from ..bench.vla import load_policy as load_vla
+    from ..vla.distill_vla import distill
+    from .record import lerobot_frames, load_lerobot_dataset
+
+    vla, state_keys, camera_keys = load_vla(args.policy)
+    dataset = load_lerobot_dataset(args.dataset)
+    frames = lerobot_frames(dataset, vla.config.chunk_size, state_keys, camera_keys, every=args.every)
+    samples = [sample for _, _, sample in frames]
+    result = distill(vla, samples, args.out, args.steps, args.lr, args.batch_size, args.ar_weight, args.seed)
+    folder = export_lerobot(result.policy, dataset, Path(args.out) / "lerobot")
+    print(f"distilled in {result.time_s / 60:.1f} min; LeRobot checkpoint: {folder}")
+
+
 # --------------------------------------------------------------------------------------------------
 # evaluate
 # --------------------------------------------------------------------------------------------------
@@ -203,8 +219,19 @@ def _run_spec(text: str) -> tuple[str, str]:
 
 
 def eval_command(args: argparse.Namespace) -> None:
+    from .evaluate import Setting
+
     seeds = range(args.first_seed, args.first_seed + args.episodes)
-    run_eval(args.run, seeds, args.out, append=args.append)
+    settings = None
+    if args.settings:
+        try:
+            settings = [Setting(**item) for item in json.loads(args.settings)]
+        except (json.JSONDecodeError, TypeError) as err:
+            raise SystemExit(
+                f"--settings must be a JSON list of settings such as "
+                f'[{{"decoding": "jacobi", "init": "warm_start", "refine": "ngram"}}] ({err})'
+            ) from err
+    run_eval(args.run, seeds, args.out, settings, append=args.append)
 
 
 def demo_command(args: argparse.Namespace) -> None:
@@ -245,6 +272,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--vla-config", default=None, help="JSON of VLAConfig overrides, e.g. '{\"text_layers\": 2}'")
     p.set_defaults(run_fn=train_command)
+    p = sub.add_parser("distill", help=distill_command.__doc__)
+    p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT, help="trained policy (either folder kind)")
+    p.add_argument("--dataset", type=Path, required=True, help="the demonstrations it was trained on")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--every", type=int, default=8, help="use every k-th frame of each episode")
+    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--ar-weight", type=float, default=1.0, help="weight of the AR loss on the demonstrations")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(run_fn=distill_command)
     p = sub.add_parser("eval", help="closed-loop AR vs Jacobi: sim_eval.json, .md and plots")
     p.add_argument("--run", type=_run_spec, action="append", required=True, metavar="ENV=CHECKPOINT",
                    help="an env and the pdvla LeRobot checkpoint to evaluate in it (repeatable)")  # fmt: skip
@@ -252,6 +290,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--append", action="store_true", help="add to the runs already in OUT/sim_eval.json")
+    p.add_argument("--settings", default=None,
+                   help='JSON list of settings (default: AR, Jacobi h{D,16,l}, warm start, chunk 1), e.g. '
+                        '\'[{"decoding": "autoregressive"}, {"decoding": "jacobi", "init": "warm_start", '
+                        '"refine": "ngram"}]\'')  # fmt: skip
     p.set_defaults(run_fn=eval_command)
     p = sub.add_parser("demo", help=demo_command.__doc__)
     p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT)

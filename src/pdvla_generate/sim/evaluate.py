@@ -48,13 +48,15 @@ class Setting:
     horizon: int | None = None
     init: str = "random"
     chunk_size: int | None = None
+    refine: str = "none"
 
     @property
     def label(self) -> str:
         chunk = f" c{self.chunk_size}" if self.chunk_size else ""
         if self.decoding == "autoregressive":
             return f"AR{chunk}"
-        return f"Jacobi h{self.horizon or 'l'} {self.init}{chunk}"
+        refine = "" if self.refine == "none" else f"+{self.refine}"
+        return f"Jacobi h{self.horizon or 'l'} {self.init}{refine}{chunk}"
 
 
 def default_settings(action_dim: int, n_tokens: int, chunk_size: int) -> list[Setting]:
@@ -85,9 +87,12 @@ def configure(policy: Any, setting: Setting) -> Setting:
     jacobi = setting.decoding == "jacobi"
     cfg.decoding, cfg.horizon, cfg.init = setting.decoding, setting.horizon, setting.init
     cfg.n_action_steps = setting.chunk_size or cfg.chunk_size
+    cfg.refine = setting.refine
     policy.reset()
+    policy.forget()
     horizon = (setting.horizon or n_tokens) if jacobi else None
-    return Setting(setting.decoding, horizon, setting.init if jacobi else "random", cfg.n_action_steps)
+    init = setting.init if jacobi else "random"
+    return Setting(setting.decoding, horizon, init, cfg.n_action_steps, setting.refine if jacobi else "none")
 
 
 def _batch(obs: dict[str, Any], task: str) -> dict[str, Any]:
@@ -134,6 +139,7 @@ def summarize(
         "decoding": setting.decoding,
         "horizon": setting.horizon if setting.decoding == "jacobi" else None,
         "init": setting.init if setting.decoding == "jacobi" else None,
+        "refine": setting.refine,
         "chunk_size": setting.chunk_size,
         "episodes": len(results),
         "seeds": [r.seed for r in results],

@@ -1,7 +1,7 @@
 """A small LLaVA-style VLA with PD-VLA decoding: config, tokenizer, processor, model/policy, training."""
 
 from .configuration_vla import DEFAULT_PROMPT_TEMPLATE, VLAConfig
-from .modeling_vla import ActionGrammar, VLAPolicy, build_small_vla, warm_start_ids
+from .modeling_vla import ActionGrammar, VLAPolicy, build_small_vla, shifted_chunk, warm_start_ids
 from .processor_vla import VLAProcessor, discretize_state, format_state, to_pixel_values
 from .tokenizer_vla import SPECIAL_TOKENS, VLATokenIds, build_vla_tokenizer, token_ids
 
@@ -19,5 +19,6 @@ __all__ = [
     "format_state",
     "to_pixel_values",
     "token_ids",
+    "shifted_chunk",
     "warm_start_ids",
 ]

@@ -38,6 +38,7 @@ __all__ = [
     "ActionGrammar",
     "VLAPolicy",
     "build_small_vla",
+    "shifted_chunk",
     "vla_generation_config",
     "warm_start_ids",
 ]
@@ -183,6 +184,24 @@ def warm_start_ids(action_ids: ArrayLike, chunk_size: int, end_token_id: int) ->
     padded = np.concatenate([steps, np.repeat(steps[:, -1:], chunk_size - steps.shape[1], axis=1)], axis=1)
     end = np.full((ids.shape[0], 1), end_token_id, dtype=np.int64)
     return np.concatenate([padded.reshape(ids.shape[0], -1), end], axis=1)
+
+
+def shifted_chunk(previous: ArrayLike, executed: int, extrapolate: bool = False) -> NDArray[np.float64]:
+    """A warm start ``[B, m, D]`` from the previous chunk ``[B, m, D]`` after ``executed`` of its steps ran.
+
+    Its unexecuted steps come first (they were planned for exactly these times); the new steps hold
+    its last action or, with ``extrapolate``, continue its last motion linearly (smooth trajectories).
+    """
+    previous = np.asarray(previous, dtype=np.float64)
+    if previous.ndim != 3 or previous.shape[1] == 0:
+        raise ValueError(f"the previous chunk must have shape [B, m>=1, D], got {previous.shape}")
+    m = previous.shape[1]
+    if not 0 <= executed <= m:
+        raise ValueError(f"executed must be within 0..{m} (the chunk's steps), got {executed}")
+    tail = previous[:, executed:]
+    velocity = previous[:, -1:] - previous[:, -2:-1] if extrapolate and m > 1 else np.zeros_like(previous[:, -1:])
+    steps = previous[:, -1:] + velocity * np.arange(1, executed + 1)[None, :, None]
+    return np.concatenate([tail, steps], axis=1)
 
 
 class _ForwardClock:
@@ -349,6 +368,7 @@ class VLAPolicy:
         init: Any = "random",
         seed: int | None = 0,
         constrained: bool = False,
+        refine: Any = None,
     ) -> tuple[torch.LongTensor, dict[str, Any]]:
         """Generated ids ``[B, <= m * D + 1]`` for a processor batch, with decoding counters and timings.
 
@@ -372,6 +392,8 @@ class VLAPolicy:
         if decoding == "jacobi":
             action_ids = torch.as_tensor(self.action_tokenizer.action_token_ids)
             options.update(horizon=horizon, init=init, init_token_ids=action_ids, seed=seed)
+            if refine is not None:
+                options["refine"] = refine
         with torch.no_grad(), _ForwardClock(self.model) as clock:
             out = self.model.generate(**inputs, decoding=decoding, **options)
         new = out.sequences[:, prompt_length:]
@@ -400,13 +422,15 @@ class VLAPolicy:
         seed: int | None = 0,
         constrained: bool = False,
         on_malformed: str = "raise",
+        refine: Any = None,
     ) -> tuple[NDArray[np.float64], dict[str, Any]]:
         """Action chunks ``[B, m, D]`` (raw units) for a batch of observations, and decoding stats.
 
         decoding: "jacobi" (PD-VLA; same chunk as greedy AR) or "autoregressive". horizon: Jacobi block
         size (default: all ``m * D + 1`` tokens). init: "random" (random action tokens, the paper),
         "pad", "repeat", or guesses per position. warm_start: the previous chunk's unexecuted actions
-        ``[B, k, D]`` (raw units) as Jacobi's initial guess; overrides ``init``. constrained: mask the
+        ``[B, k, D]`` (raw units) as Jacobi's initial guess; overrides ``init``. refine: a
+        ``guesses.Refiner`` for the open guesses between Jacobi passes. constrained: mask the
         logits to the action grammar (always well-formed). on_malformed: "raise" raises
         ``MalformedChunkError`` naming the row; "constrained" decodes the malformed rows again with the
         grammar mask and lists them in ``stats["fallback_rows"]``. Falling back to plain AR would not
@@ -422,7 +446,7 @@ class VLAPolicy:
         batch = self.processor(images, instructions, states)
         prepared = time.perf_counter()
         spec = self._init_spec(init, warm_start, len(images))
-        decode = self._decoder(batch, decoding=decoding, horizon=horizon, init=spec, seed=seed)
+        decode = self._decoder(batch, decoding=decoding, horizon=horizon, init=spec, seed=seed, refine=refine)
         ids, stats = decode(list(range(len(images))), constrained)
         detokenize_start = time.perf_counter()
         actions, valid, _ = self.decode_tokens(ids.cpu().numpy())

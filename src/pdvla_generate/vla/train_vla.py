@@ -172,6 +172,19 @@ def action_loss(logits: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tenso
     return loss, accuracy
 
 
+def supervised_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The action cross-entropy of a ``TrainingCollator`` batch."""
+    inputs = {k: v for k, v in batch.items() if k != "labels"}
+    return action_loss(model(**inputs).logits, batch["labels"])
+
+
+def to_device(batch: Any, device: torch.device) -> Any:
+    """Tensors of a (nested) batch on ``device``."""
+    if isinstance(batch, dict):
+        return {k: to_device(v, device) for k, v in batch.items()}
+    return batch.to(device) if isinstance(batch, torch.Tensor) else batch
+
+
 @lru_cache(maxsize=8)
 def _epoch_order(n: int, seed: int, epoch: int) -> tuple[int, ...]:
     generator = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
@@ -315,6 +328,9 @@ def train(
     progress: bool = True,
     callback: Callable[[int, dict[str, float]], None] | None = None,
     accelerator: Accelerator | None = None,
+    policy: VLAPolicy | None = None,
+    collate_fn: Callable[[list[Any]], dict[str, Any]] | None = None,
+    loss_fn: Callable[[torch.nn.Module, dict[str, Any]], tuple[torch.Tensor, torch.Tensor]] | None = None,
 ) -> TrainResult:
     """Train for ``steps`` optimizer steps of ``batch_size`` samples; return the trained policy.
 
@@ -322,6 +338,9 @@ def train(
     tokenizer, statistics and config win over ``config``). Checkpoints are written every
     ``save_every`` steps and at the end; the trained policy goes to ``out_dir/final``.
     ``callback(step, {"loss", "accuracy", "lr"})`` runs after each step (and after its checkpoint).
+    ``policy`` fine-tunes a trained policy instead of a fresh one (``dataset`` may then hold any items
+    that ``collate_fn`` batches); ``loss_fn(model, batch) -> (loss, accuracy)`` replaces the action
+    cross-entropy (see ``distill_vla``).
     """
     if steps < 0 or batch_size < 1:
         raise ValueError(f"steps must be >= 0 and batch_size >= 1, got {steps} and {batch_size}")
@@ -331,7 +350,11 @@ def train(
     if batch_size % accelerator.num_processes:
         raise ValueError(f"batch_size {batch_size} must be a multiple of the {accelerator.num_processes} processes")
     checkpoint = latest_checkpoint(out_dir) if resume else None
-    policy = _resumed_policy(checkpoint) if checkpoint is not None else initial_policy(config, dataset)
+    if checkpoint is not None:
+        policy = _resumed_policy(checkpoint)
+    elif policy is None:
+        policy = initial_policy(config, dataset)
+    loss_fn = loss_fn or supervised_loss
     set_seed(seed)
     model = policy.model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
@@ -345,16 +368,13 @@ def train(
     sampler = _StepSampler(
         len(dataset), batch_size, seed, start_step, steps, accelerator.process_index, accelerator.num_processes
     )
-    loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=TrainingCollator(policy))
+    loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=collate_fn or TrainingCollator(policy))
     bar = tqdm(
         total=steps, initial=start_step, desc="train VLA", disable=not (progress and accelerator.is_main_process)
     )
     every = save_every or steps
     for batch in loader:
-        batch = {k: v.to(accelerator.device) for k, v in batch.items()}
-        labels = batch.pop("labels")
-        logits = model(**batch).logits
-        loss, accuracy = action_loss(logits, labels)
+        loss, accuracy = loss_fn(model, to_device(batch, accelerator.device))
         accelerator.backward(loss)
         if max_grad_norm:
             accelerator.clip_grad_norm_(model.parameters(), max_grad_norm)
