@@ -155,3 +155,19 @@ def test_benchmark_replaces_only_pi0_fast_records():
     assert merged["machine"] == {"device": "x"}
     assert merged["runs"] == [{"method": "jacobi"}, {"policy": "pi0_fast", "method": "new"}]
     assert set(merge_records(None, [])) == {"machine", "runs"}
+
+
+def test_environment_variable_turns_jacobi_on_for_policies_lerobot_builds(tmp_path):
+    """lerobot-eval builds its policy itself; $PDVLA_PI0_FAST (read when the plugin loads) still applies."""
+    from pdvla_generate.lerobot.pi0_fast import disable_from_environment, enable_from_environment
+
+    with pytest.raises(ValueError, match="options are horizon"):
+        enable_from_environment({"PDVLA_PI0_FAST": "jacobi:depth=3"})
+    assert not enable_from_environment({})
+    try:
+        assert enable_from_environment({"PDVLA_PI0_FAST": "jacobi:horizon=4,init=pad"})
+        built = build_tiny_pi0_fast(tmp_path, max_decoding_steps=STEPS, end_bias=4.0)
+        assert is_jacobi_enabled(built) and built.model.sample_actions_fast_kv_cache.options.horizon == 4
+    finally:
+        disable_from_environment()
+    assert not is_jacobi_enabled(build_tiny_pi0_fast(tmp_path / "again", max_decoding_steps=STEPS))

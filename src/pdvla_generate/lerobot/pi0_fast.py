@@ -16,6 +16,7 @@ so ``predict_action_chunk``, ``select_action``, detokenization and lerobot-eval 
 
 from __future__ import annotations
 
+import os
 import types
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -37,6 +38,8 @@ __all__ = [
     "JacobiSampleActions",
     "Pi0FastBlocks",
     "action_token_ids",
+    "disable_from_environment",
+    "enable_from_environment",
     "enable_jacobi",
     "is_jacobi_enabled",
     "sampler_inputs",
@@ -245,3 +248,50 @@ def sampler_inputs(policy: PI0FastPolicy, batch: dict[str, torch.Tensor]) -> tup
     """The positional arguments ``predict_action_chunk`` hands the token loop for a preprocessed ``batch``."""
     images, image_masks = policy._preprocess_images(batch)
     return images, image_masks, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+
+
+ENV_VAR = "PDVLA_PI0_FAST"
+
+
+def parse_environment(value: str) -> dict[str, Any]:
+    """``"jacobi"`` or ``"jacobi:horizon=16,init=pad"`` as ``enable_jacobi`` keywords."""
+    decoding, _, rest = value.partition(":")
+    options: dict[str, Any] = {"decoding": decoding.strip()}
+    for item in (p for p in rest.split(",") if p.strip()):
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or key not in ("horizon", "init", "seed"):
+            raise ValueError(f"{ENV_VAR}={value!r}: options are horizon=N, init=NAME, seed=N (got {item!r})")
+        options[key] = raw.strip() if key == "init" else int(raw)
+    check_decoding(options["decoding"])
+    return options
+
+
+def enable_from_environment(environ: dict[str, str] | None = None) -> bool:
+    """Turn Jacobi on for every PI0FastPolicy built from now on when ``$PDVLA_PI0_FAST`` asks for it.
+
+    LeRobot's scripts build their policy internally (``lerobot-eval --policy.path=...``) but import
+    every installed ``lerobot_policy_*`` plugin first; ours calls this, so
+    ``PDVLA_PI0_FAST=jacobi:horizon=16 lerobot-eval --policy.path=<pi0_fast> ...`` decodes with Jacobi.
+    """
+    value = (os.environ if environ is None else environ).get(ENV_VAR, "").strip()
+    if not value or getattr(PI0FastPolicy.__init__, "_pdvla_options", None) == value:
+        return bool(value)
+    options = parse_environment(value)
+    original = getattr(PI0FastPolicy.__init__, "_pdvla_original", PI0FastPolicy.__init__)
+
+    def init(self: PI0FastPolicy, *args: Any, **kwargs: Any) -> None:
+        original(self, *args, **kwargs)
+        enable_jacobi(self, **options)
+
+    init._pdvla_original = original  # type: ignore[attr-defined]
+    init._pdvla_options = value  # type: ignore[attr-defined]
+    PI0FastPolicy.__init__ = init
+    return True
+
+
+def disable_from_environment() -> None:
+    """Undo :func:`enable_from_environment` (policies built later use pi0_fast's own loop)."""
+    original = getattr(PI0FastPolicy.__init__, "_pdvla_original", None)
+    if original is not None:
+        PI0FastPolicy.__init__ = original

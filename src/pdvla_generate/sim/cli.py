@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -195,12 +196,13 @@ def run_eval(
     from .evaluate import default_settings, evaluate, markdown_table, write_results
 
     records: list[dict[str, Any]] = []
+    run_id = time.strftime("%Y-%m-%dT%H:%M:%S")  # settings of one run share it: compare Hz within a run
     for env_name, policy_path in runs:
         policy = load_policy(policy_path)
         cfg = policy.config
         chosen = settings or default_settings(cfg.action_dim, cfg.chunk_size * cfg.action_dim + 1, cfg.chunk_size)
         found = evaluate(policy, sim_env(env_name).make, env_name, chosen, seeds)
-        records += [{**r, "policy": str(policy_path)} for r in found]
+        records += [{**r, "policy": str(policy_path), "run_id": run_id} for r in found]
     previous = Path(out) / "sim_eval.json"
     kept = json.loads(previous.read_text())["runs"] if append and previous.exists() else []
     write_results([*kept, *records], out)
