@@ -26,7 +26,7 @@ def plot_decoding_speed(records: Sequence[dict[str, Any]], out_dir: Path, stem: 
     plt = _pyplot()
     ours = list(records)
     ar = next(r for r in ours if r["method"] == "autoregressive")
-    jacobi = [r for r in ours if r["method"] == "jacobi"]
+    jacobi = [r for r in ours if r["method"] == "jacobi" and r.get("options", "-") == "-"]  # refiners: one horizon
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     panels = [
         ("fixed tokens", lambda r: r["fixed_tokens"] or 0.0),
@@ -44,7 +44,7 @@ def plot_decoding_speed(records: Sequence[dict[str, Any]], out_dir: Path, stem: 
     fig.tight_layout()
     paths = [atomic_save_figure(fig, out_dir / f"{stem}_horizon.png")]
 
-    fig, ax = plt.subplots(figsize=(max(7, 0.9 * len(ours)), 4.2))
+    fig, ax = plt.subplots(figsize=(max(7, 0.9 * len(ours)), 5.5))
     means = [r["tokens_per_s"]["mean"] for r in ours]
     low = [r["tokens_per_s"]["mean"] - r["tokens_per_s"]["min"] for r in ours]
     high = [r["tokens_per_s"]["max"] - r["tokens_per_s"]["mean"] for r in ours]
@@ -53,8 +53,8 @@ def plot_decoding_speed(records: Sequence[dict[str, Any]], out_dir: Path, stem: 
         color = "k" if r["exact"] else "tab:red"
         ax.errorbar([i], [means[i]], yerr=[[low[i]], [high[i]]], fmt="none", ecolor=color, capsize=5)
     ax.set_xticks(range(len(ours)), [r["label"] for r in ours], rotation=35, ha="right", fontsize=8)
-    ax.set_ylabel("decoding speed (tokens/s): min / mean / max")
-    ax.set_title("red bars: output differs from AR on some observation", fontsize=9)
+    ax.set_ylabel("tokens/s: mean (bar), min-max (whisker)")
+    ax.set_title("blue: Jacobi; grey: AR and transformers' decoders; a red whisker: tokens differ from AR", fontsize=9)
     fig.tight_layout()
     paths.append(atomic_save_figure(fig, out_dir / f"{stem}_speed.png"))
     return paths

@@ -325,9 +325,8 @@ def markdown_table(records: Sequence[dict[str, Any]]) -> str:
 
 def horizon_table(records: Sequence[dict[str, Any]], init: str = "random") -> str:
     """The paper's decoding-horizon table: horizon against fixed tokens, speed and Hz (one init)."""
-    rows = [
-        r for r in ours(records) if r["method"] == "autoregressive" or (r["method"] == "jacobi" and r["init"] == init)
-    ]
+    plain = [r for r in ours(records) if r.get("options", "-") == "-"]  # refined decoders run at one horizon
+    rows = [r for r in plain if r["method"] == "autoregressive" or (r["method"] == "jacobi" and r["init"] == init)]
     head = "| horizon | fixed tokens | tokens/s (mean) | Hz | passes/chunk |\n|---|---|---|---|---|\n"
     body = "".join(
         f"| {'AR' if r['method'] == 'autoregressive' else r['horizon']} | {r['fixed_tokens'] or 0:.2f} | "
@@ -357,6 +356,14 @@ def write_report(report: dict[str, Any], out: Path, variant: str = "base") -> li
     stem = out.stem if variant == "base" else f"{out.stem}_{variant}"
     paths += plot_decoding_speed(ours(report["runs"], variant), out.parent, stem)
     return paths
+
+
+def shown(path: Path) -> str:
+    """A path as results files show it: relative to the repository when inside it."""
+    try:
+        return str(Path(path).resolve().relative_to(REPO_ROOT))
+    except ValueError:
+        return str(path)
 
 
 def _int_list(text: str, policy: VLAPolicy) -> list[int]:
@@ -436,24 +443,24 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         draft, _, _ = load_policy(args.draft)
         check_draft(policy, draft)
         decoders.append(Assisted(draft.model, name=args.draft.name))
-        draft_info = {"path": str(args.draft), "parameters": sum(p.numel() for p in draft.model.parameters())}
+        draft_info = {"path": shown(args.draft), "parameters": sum(p.numel() for p in draft.model.parameters())}
     every = executed
     observations = replay_observations(args.dataset, m, state_keys, camera_keys, args.episodes, args.per_episode, every)
     if not observations:
         raise SystemExit(f"--dataset {args.dataset} gave no observations")
     results = run(policy, observations, decoders, args.repeats, executed, progress=not args.no_progress)
     records = [
-        {**r, "model_path": str(args.policy)} for r in summarise(results, executed, args.repeats, args.model_variant)
+        {**r, "model_path": shown(args.policy)} for r in summarise(results, executed, args.repeats, args.model_variant)
     ]
     report = {
         "machine": machine_info(),
         "model": {
-            "path": str(args.policy),
+            "path": shown(args.policy),
             "parameters": sum(p.numel() for p in policy.model.parameters()),
             "chunk": f"{m} x {policy.config.action_dim} = {policy.chunk_format.n_action_tokens} action tokens + end",
             "draft": draft_info,
         },
-        "dataset": {"path": str(args.dataset), "observations": len(observations), "executed_steps": executed},
+        "dataset": {"path": shown(args.dataset), "observations": len(observations), "executed_steps": executed},
         "runs": records,
     }
     write_report(report, args.out, args.model_variant)
