@@ -4,6 +4,7 @@ LeRobot's own loader and, in closed loop, Jacobi decoding gives the AR actions s
 from pathlib import Path
 
 import pytest
+import torch
 from lerobot.policies.factory import get_policy_class
 from lerobot.utils.import_utils import register_third_party_plugins
 
@@ -33,3 +34,30 @@ def test_shipped_checkpoint_gives_ar_actions_with_jacobi_in_closed_loop():
 
 def test_shipped_checkpoint_is_small_enough_to_ship():
     assert sum(p.stat().st_size for p in Path(SHIPPED_CHECKPOINT).iterdir()) < 5_000_000
+
+
+def test_temporal_ensembling_averages_chunks_and_keeps_jacobi_exact():
+    register_third_party_plugins()
+    policy = get_policy_class("pdvla").from_pretrained(str(SHIPPED_CHECKPOINT))
+    settings = [
+        Setting("autoregressive", temporal_ensemble=0.01),
+        Setting("jacobi", None, "warm_start", None, "ngram", 0.01),
+    ]
+    records = evaluate(policy, lambda: make_so101_env(64, max_steps=12), "so101", settings, [3], progress=False)
+    assert records[1]["same_actions_as_ar"] and records[0]["chunks"] == records[0]["avg_episode_length"] == 12
+    # the first step has one chunk to average; later steps mix several chunks' predictions
+    policy.reset()
+    env = make_so101_env(64, max_steps=12)
+    try:
+        obs, _ = env.reset(seed=3)
+        from pdvla_generate.sim.evaluate import _batch
+
+        batch = _batch(obs, env.task)
+        chunk = policy.predict_action_chunk(batch)
+        policy.reset()
+        assert torch.allclose(policy.select_action(batch), chunk[:, 0])
+        w = torch.exp(-0.01 * torch.arange(2.0))  # ACT's weights: the older prediction weighs most
+        expected = (w[0] * chunk[:, 1] + w[1] * chunk[:, 0]) / w.sum()  # same observation, same chunk again
+        assert torch.allclose(policy.select_action(batch), expected, atol=1e-6)
+    finally:
+        env.close()

@@ -36,6 +36,8 @@ class PDVLAConfig(PreTrainedConfig):
     previous chunk's last motion linearly).
     refine: "ngram" keeps a pool of the chunks the policy decoded (kept across episodes) and guesses the
     open tokens between Jacobi passes from it (``guesses.NgramPool``); "none" keeps Jacobi's own.
+    temporal_ensemble_coeff: when set, the policy decodes a chunk every step and executes the
+    exponentially weighted mean of every chunk's prediction for that step (LeRobot's ACT ensembler).
     on_malformed: what a chunk that breaks the action grammar does; the fallback rows are logged.
     """
 
@@ -46,6 +48,7 @@ class PDVLAConfig(PreTrainedConfig):
     horizon: int | None = None
     init: str = "random"
     refine: str = "none"
+    temporal_ensemble_coeff: float | None = None  # ACT's temporal ensembling (needs n_action_steps=1)
     on_malformed: str = "constrained"  # re-decode a malformed chunk under the action grammar ("raise": error)
     instruction: str = ""  # used when a batch carries no "task"
     n_bins: int = 256
@@ -85,6 +88,11 @@ class PDVLAConfig(PreTrainedConfig):
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
         if self.refine not in REFINERS:
             raise ValueError(f"refine must be one of {REFINERS}, got {self.refine!r}")
+        if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
+            raise ValueError(
+                f"temporal ensembling decodes a chunk every step: set n_action_steps=1 "
+                f"(got {self.n_action_steps}) or temporal_ensemble_coeff=None"
+            )
         if not 1 <= self.n_action_steps <= self.chunk_size:
             raise ValueError(f"need 1 <= n_action_steps <= chunk_size, got {self.n_action_steps}, {self.chunk_size}")
         if self.n_obs_steps != 1:

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor
@@ -82,6 +83,8 @@ class PDVLAPolicy(PreTrainedPolicy):
         self._queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
         self._previous: np.ndarray | None = None
         self.decode_log: list[dict[str, Any]] = []
+        coeff = self.config.temporal_ensemble_coeff
+        self._ensembler = None if coeff is None else ACTTemporalEnsembler(coeff, self.config.chunk_size)
 
     def forget(self) -> None:
         """Drop the n-gram memory too (``reset`` keeps it across episodes, as a deployed policy would)."""
@@ -149,6 +152,8 @@ class PDVLAPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        if self._ensembler is not None:
+            return self._ensembler.update(self.predict_action_chunk(batch))
         if not self._queue:
             chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
             self._queue.extend(chunk.transpose(0, 1))
@@ -157,7 +162,7 @@ class PDVLAPolicy(PreTrainedPolicy):
     @property
     def queue_empty(self) -> bool:
         """True when the next ``select_action`` will run the model (and so needs a fresh observation)."""
-        return not self._queue
+        return self._ensembler is not None or not self._queue
 
     # ---------------------------------------------------------------- from the package's own trainer
 

@@ -49,10 +49,12 @@ class Setting:
     init: str = "random"
     chunk_size: int | None = None
     refine: str = "none"
+    temporal_ensemble: float | None = None  # ACT's coefficient; executes one ensembled action per call
 
     @property
     def label(self) -> str:
         chunk = f" c{self.chunk_size}" if self.chunk_size else ""
+        chunk += "" if self.temporal_ensemble is None else f" te{self.temporal_ensemble:g}"
         if self.decoding == "autoregressive":
             return f"AR{chunk}"
         refine = "" if self.refine == "none" else f"+{self.refine}"
@@ -86,13 +88,15 @@ def configure(policy: Any, setting: Setting) -> Setting:
     n_tokens = cfg.chunk_size * cfg.action_dim + 1
     jacobi = setting.decoding == "jacobi"
     cfg.decoding, cfg.horizon, cfg.init = setting.decoding, setting.horizon, setting.init
-    cfg.n_action_steps = setting.chunk_size or cfg.chunk_size
+    cfg.n_action_steps = 1 if setting.temporal_ensemble is not None else setting.chunk_size or cfg.chunk_size
     cfg.refine = setting.refine
+    cfg.temporal_ensemble_coeff = setting.temporal_ensemble
     policy.reset()
     policy.forget()
     horizon = (setting.horizon or n_tokens) if jacobi else None
     init = setting.init if jacobi else "random"
-    return Setting(setting.decoding, horizon, init, cfg.n_action_steps, setting.refine if jacobi else "none")
+    refine = setting.refine if jacobi else "none"
+    return Setting(setting.decoding, horizon, init, cfg.n_action_steps, refine, setting.temporal_ensemble)
 
 
 def _batch(obs: dict[str, Any], task: str) -> dict[str, Any]:
@@ -140,6 +144,7 @@ def summarize(
         "horizon": setting.horizon if setting.decoding == "jacobi" else None,
         "init": setting.init if setting.decoding == "jacobi" else None,
         "refine": setting.refine,
+        "temporal_ensemble": setting.temporal_ensemble,
         "chunk_size": setting.chunk_size,
         "episodes": len(results),
         "seeds": [r.seed for r in results],
