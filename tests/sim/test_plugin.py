@@ -159,3 +159,14 @@ def test_eval_command_writes_the_results_contract(so101_checkpoint, tmp_path, mo
         assert (tmp_path / name).stat().st_size > 0
     with pytest.raises(SystemExit):
         cli.main(["eval", "--run", "mars=somewhere", "--out", str(tmp_path)])
+
+
+def test_train_can_fine_tune_a_trained_policy(so101_dataset, so101_checkpoint, tmp_path):
+    """``pdvla sim train --init-from``: zero steps from a checkpoint export exactly its weights."""
+    from pdvla_generate.lerobot.modeling_pdvla import PDVLAPolicy
+    from pdvla_generate.sim.cli import train_policy
+
+    folder = train_policy(so101_dataset, tmp_path, steps=0, batch_size=4, init_from=so101_checkpoint)
+    start, tuned = PDVLAPolicy.from_pretrained(str(so101_checkpoint)), PDVLAPolicy.from_pretrained(str(folder))
+    a, b = start.model.state_dict(), tuned.model.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

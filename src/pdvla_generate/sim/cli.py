@@ -96,9 +96,11 @@ def train_policy(
     weight_decay: float = 0.01,
     vla_overrides: dict[str, Any] | None = None,
     seed: int = 0,
+    init_from: str | Path | None = None,
 ) -> Path:
     """Train the small VLA on LeRobotDatasets (same features and task; e.g. clean and DART demonstrations)
-    and export it as a LeRobot checkpoint; returns its folder."""
+    and export it as a LeRobot checkpoint; returns its folder. ``init_from``: fine-tune that trained
+    policy (either folder kind; its vocabulary and statistics are kept) instead of a fresh one."""
     from ..vla.configuration_vla import VLAConfig
     from ..vla.train_vla import VLADataset, train
     from .record import load_lerobot_dataset, samples_from_lerobot
@@ -118,9 +120,14 @@ def train_policy(
         zero_bin=True,
         seed=seed,
     ).replace(**(vla_overrides or {}))
+    start = None
+    if init_from is not None:
+        from ..bench.vla import load_policy as load_vla
+
+        start = load_vla(init_from)[0]
     result = train(
         config, samples, out_dir, steps, lr, batch_size, seed=seed, weight_decay=weight_decay,
-        warmup_steps=min(100, steps // 10), save_every=max(1, steps // 5),
+        warmup_steps=min(100, steps // 10), save_every=max(1, steps // 5), policy=start,
     )  # fmt: skip
     return export_lerobot(result.policy, dataset, Path(out_dir) / "lerobot")
 
@@ -151,7 +158,7 @@ def train_command(args: argparse.Namespace) -> None:
     overrides = json.loads(args.vla_config) if args.vla_config else None
     folder = train_policy(
         args.dataset, args.out, args.steps, args.chunk_size, args.batch_size, args.lr, args.weight_decay, overrides,
-        args.seed,
+        args.seed, args.init_from,
     )  # fmt: skip
     print(f"LeRobot checkpoint: {folder}  (lerobot-eval --policy.path={folder} --env.type=<so101|aloha>_pdvla)")
 
@@ -273,6 +280,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--vla-config", default=None, help="JSON of VLAConfig overrides, e.g. '{\"text_layers\": 2}'")
+    p.add_argument("--init-from", type=Path, default=None, help="fine-tune this trained policy instead of a fresh one")
     p.set_defaults(run_fn=train_command)
     p = sub.add_parser("distill", help=distill_command.__doc__)
     p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT, help="trained policy (either folder kind)")

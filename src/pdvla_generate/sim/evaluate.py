@@ -192,13 +192,21 @@ def evaluate(
     return records
 
 
+def policy_name(record: dict[str, Any]) -> str:
+    """A short name for the evaluated checkpoint: its folder (or the run folder of ``<run>/lerobot``)."""
+    path = Path(str(record.get("policy") or "policy"))
+    return path.parent.name if path.name == "lerobot" else path.name
+
+
 def markdown_table(records: Sequence[dict[str, Any]]) -> str:
-    head = "| env | setting | episodes | success | avg length | Hz | tokens/s | passes/chunk | fixed | same as AR |"
-    rows = [head, "|" + "---|" * 10]
+    columns = ("env", "policy", "setting", "episodes", "success", "avg length", "Hz", "tokens/s", "passes/chunk",
+               "fixed", "same as AR")  # fmt: skip
+    head = "| " + " | ".join(columns) + " |"
+    rows = [head, "|" + "---|" * len(columns)]
     for r in records:
         same = "" if r["same_actions_as_ar"] is None else ("yes" if r["same_actions_as_ar"] else "**no**")
         rows.append(
-            f"| {r['env']} | {r['setting']} | {r['episodes']} | {r['success_rate']:.2f} | "
+            f"| {r['env']} | {policy_name(r)} | {r['setting']} | {r['episodes']} | {r['success_rate']:.2f} | "
             f"{r['avg_episode_length']:.1f} | {r['hz']:.1f} | {r['tokens_per_s']:.0f} | "
             f"{r['forward_passes_per_chunk']:.2f} | {r['fixed_tokens']:.2f} | {same} |"
         )
@@ -212,7 +220,7 @@ def plot_results(records: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = [f"{r['env']}\n{r['setting']}" for r in records]
+    labels = [f"{r['env']} {policy_name(r)}\n{r['setting']}" for r in records]
     x = np.arange(len(records))
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(max(6, 1.2 * len(records)), 7), sharex=True)
     ax1.bar(x, [r["success_rate"] for r in records], color="tab:green")
