@@ -269,14 +269,13 @@ class StepExtrapolation:
     def __call__(
         self, sequence: torch.LongTensor, prompt_length: int, block: torch.LongTensor, changed: torch.BoolTensor
     ) -> torch.LongTensor:
-        out = block.clone()
-        rows = out.tolist()
-        for row, generated in enumerate(_generated_rows(sequence, prompt_length)):
-            known = generated + rows[row]
+        rows = []
+        for generated, guesses, unsettled in zip(_generated_rows(sequence, prompt_length), block.tolist(), changed):
+            known = generated + guesses
             for j in range(block.shape[1]):
-                if changed[row, j]:
+                if unsettled[j]:
                     value = self.guess_at(known, len(generated) + j)
                     if value is not None:
                         known[len(generated) + j] = value
-            out[row] = torch.as_tensor(known[len(generated) :], dtype=block.dtype)
-        return out
+            rows.append(known[len(generated) :])
+        return torch.as_tensor(rows, dtype=block.dtype, device=block.device)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
 import statistics
 from collections import Counter
 from collections.abc import Sequence
@@ -342,8 +343,6 @@ def write_report(report: dict[str, Any], out: Path, variant: str = "base") -> li
     from .plots import plot_decoding_speed
 
     if out.exists():
-        import json
-
         previous = json.loads(out.read_text()).get("runs", [])
         report["runs"] = [*report["runs"], *(r for r in previous if not ours([r], variant))]
     paths = [atomic_write_json(out, report)]

@@ -130,6 +130,7 @@ class PDVLAPolicy(PreTrainedPolicy):
         """Action chunks ``[B, chunk_size, action_dim]`` in the dataset's units."""
         samples = self._samples(batch)
         init = "random" if self.config.init.startswith("warm_start") else self.config.init
+        pool = self._refiner()
         actions, stats = self.vla.predict_action_chunks(
             [s.images for s in samples],
             [s.instruction for s in samples],
@@ -140,11 +141,11 @@ class PDVLAPolicy(PreTrainedPolicy):
             warm_start=self._warm_start(),
             seed=self.config.seed,
             on_malformed=self.config.on_malformed,
-            refine=self._refiner(),
+            refine=pool,
         )
-        if self._refiner() is not None:
+        if pool is not None:
             for row in stats["token_ids"]:
-                self._pool.observe(row.tolist())
+                pool.observe(row.tolist())
         self._previous = actions
         self.decode_log.append({k: v for k, v in stats.items() if not isinstance(v, np.ndarray)})
         device = batch[self.config.camera_keys[0]].device
