@@ -50,9 +50,9 @@ def test_temporal_ensembling_averages_chunks_and_keeps_jacobi_exact():
     env = make_so101_env(64, max_steps=12)
     try:
         obs, _ = env.reset(seed=3)
-        from pdvla_generate.sim.evaluate import _batch
+        from pdvla_generate.sim.evaluate import policy_batch
 
-        batch = _batch(obs, env.task)
+        batch = policy_batch(obs, env.task)
         chunk = policy.predict_action_chunk(batch)
         policy.reset()
         assert torch.allclose(policy.select_action(batch), chunk[:, 0])

@@ -1,6 +1,7 @@
-"""``pdvla sim {record,train,distill,eval,demo}``: demonstrations, training and AR-vs-Jacobi evaluation in MuJoCo.
+"""``pdvla sim {record,dagger,train,distill,eval,demo}``: demonstrations, training, AR-vs-Jacobi evaluation.
 
     pdvla sim record --env so101 --episodes 400 --out data/so101_pick_place
+    pdvla sim dagger --policy runs/so101/lerobot --episodes 100 --out data/so101_dagger
     pdvla sim train --dataset data/so101_pick_place --out runs/so101 --steps 3000
     pdvla sim distill --policy runs/so101/lerobot --dataset data/so101_pick_place --out runs/so101_distill
     pdvla sim eval --run so101=runs/so101/lerobot --run aloha=runs/aloha/lerobot --episodes 50
@@ -70,14 +71,41 @@ def record(args: argparse.Namespace) -> None:
     from .record import record_dataset
 
     env = sim_env(args.env)
+    if args.expert != "controller" and args.env != "so101":
+        raise SystemExit(f"--expert {args.expert} exists for so101 only")
     live = env.make(image_size=args.image_size) if args.env == "so101" else None
-    collect = (lambda s: env.collect(s, live, noise=args.noise)) if live is not None else env.collect
+    collect = env.collect
+    if live is not None:
+        collect = lambda s: env.collect(s, live, noise=args.noise, expert=args.expert)  # noqa: E731
     seeds = range(args.first_seed, args.first_seed + args.episodes)
     try:
         summary = record_dataset(collect, seeds, args.out, env.repo_id, env.fps, env.robot_type, args.videos)
     finally:
         if live is not None:
             live.close()
+    print(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in vars(summary).items()}, indent=2))
+
+
+def dagger_command(args: argparse.Namespace) -> None:
+    """Roll a trained policy out and record its visited states with the expert's labels (DAgger)."""
+    from .dagger import dagger_episode
+    from .evaluate import Setting, configure
+    from .record import record_dataset
+
+    env = sim_env(args.env)
+    if args.env != "so101":
+        raise SystemExit(f"DAgger needs an expert that labels any state; {args.env} has none (so101 has)")
+    policy = load_policy(args.policy)
+    configure(policy, Setting("jacobi", None, "warm_start", args.n_action_steps))  # the AR actions, faster
+    live = env.make(image_size=args.image_size)
+    seeds = range(args.first_seed, args.first_seed + args.episodes)
+    try:
+        summary = record_dataset(
+            lambda s: dagger_episode(policy, live, s, args.beta), seeds, args.out, env.repo_id, env.fps,
+            env.robot_type, keep_failed=True,
+        )  # fmt: skip
+    finally:
+        live.close()
     print(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in vars(summary).items()}, indent=2))
 
 
@@ -268,8 +296,20 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--videos", action="store_true", help="encode cameras as AV1 video instead of PNG frames")
     p.add_argument("--noise", type=float, default=0.0, help="so101: std of noise on the executed motion (DART)")
+    p.add_argument("--expert", default="controller", choices=("controller", "labeller"),
+                   help="so101: the shipped stateful controller, or the stateless labeller DAgger uses")  # fmt: skip
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(run_fn=record)
+    p = sub.add_parser("dagger", help=dagger_command.__doc__)
+    p.add_argument("--env", default="so101", choices=sorted(ENVS))
+    p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT, help="the policy whose states to label")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--first-seed", type=int, default=3000, help="keep apart from demonstration and evaluation seeds")
+    p.add_argument("--beta", type=float, default=0.0, help="probability of executing the expert's label per step")
+    p.add_argument("--n-action-steps", type=int, default=1, help="actions executed per policy call")
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(run_fn=dagger_command)
     p = sub.add_parser("train", help="train the small VLA (accelerate) and export a LeRobot checkpoint")
     p.add_argument("--dataset", type=Path, action="append", required=True, help="repeatable: train on several")
     p.add_argument("--out", type=Path, required=True)

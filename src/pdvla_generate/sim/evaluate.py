@@ -99,7 +99,7 @@ def configure(policy: Any, setting: Setting) -> Setting:
     return Setting(setting.decoding, horizon, init, cfg.n_action_steps, refine, setting.temporal_ensemble)
 
 
-def _batch(obs: dict[str, Any], task: str) -> dict[str, Any]:
+def policy_batch(obs: dict[str, Any], task: str) -> dict[str, Any]:
     from lerobot.envs.utils import preprocess_observation
 
     batch = preprocess_observation(obs)
@@ -114,7 +114,7 @@ def rollout(policy: Any, env: Any, seed: int) -> EpisodeResult:
     actions, success, done = [], False, False
     while not done:
         with torch.no_grad():
-            action = policy.select_action(_batch(obs, env.task))[0].cpu().numpy()
+            action = policy.select_action(policy_batch(obs, env.task))[0].cpu().numpy()
         actions.append(action)
         obs, _, terminated, truncated, info = env.step(action, render=policy.queue_empty)
         success = success or bool(info["is_success"])

@@ -65,18 +65,21 @@ def record_dataset(
     robot_type: str | None = None,
     use_videos: bool = False,
     progress: bool = True,
+    keep_failed: bool = False,
 ) -> RecordSummary:
     """Run ``collect(seed)`` for every seed and write the successful episodes to ``root``.
 
     ``root`` is replaced only when the whole dataset has been written; ``pdvla_record.json`` beside
-    LeRobot's metadata says which seeds failed.
+    LeRobot's metadata says which seeds failed. ``keep_failed`` writes failed episodes too (DAgger
+    rollouts: their frames carry the expert's labels whatever the rollout reached); they are still
+    counted and listed.
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     start = time.perf_counter()
     root = Path(root)
     dataset = None
-    frames = 0
+    frames = kept = 0
     failed: list[int] = []
     bar = tqdm(seeds, desc=f"record {repo_id}", disable=not progress)
     with atomic_directory(root) as tmp:
@@ -84,7 +87,9 @@ def record_dataset(
         try:
             for seed in bar:
                 episode = collect(int(seed))
-                if episode.success:
+                if not episode.success:
+                    failed.append(int(seed))
+                if episode.success or keep_failed:
                     if dataset is None:
                         features = dataset_features(episode.frames[0], use_videos)
                         dataset = LeRobotDataset.create(
@@ -94,9 +99,8 @@ def record_dataset(
                         dataset.add_frame({**frame, "task": episode.task})
                     dataset.save_episode()
                     frames += len(episode)
-                else:
-                    failed.append(int(seed))
-                bar.set_postfix(kept=bar.n + 1 - len(failed), failed=len(failed))
+                    kept += 1
+                bar.set_postfix(kept=kept, failed=len(failed))
         except BaseException:
             if dataset is not None:  # flush LeRobot's writers now, or they write into the removed temp folder later
                 dataset.finalize()
@@ -104,7 +108,6 @@ def record_dataset(
         if dataset is None:
             raise RuntimeError(f"all {len(failed)} demonstrations failed; nothing to record (seeds {failed[:10]}...)")
         dataset.finalize()
-        kept = len(seeds) - len(failed)
         summary = {"episodes": kept, "frames": frames, "failed": len(failed), "failed_seeds": failed}
         (tmp / SUMMARY_NAME).write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     return RecordSummary(root, kept, frames, len(failed), failed, time.perf_counter() - start)
