@@ -101,3 +101,17 @@ def test_zero_policy_scores_zero_through_lerobot_eval():
 
     envs = make_env(AlohaPDVLAEnv(episode_length=6, image_height=48, image_width=64), n_envs=1)
     assert zero_policy_success(envs["aloha_pdvla"][0], action_dim=14) == 0.0
+
+
+def test_wrist_spring_keeps_every_demonstration_in_one_posture(monkeypatch):
+    """Without the spring the right wrist's two redundant rolls drift to +-3.1 rad on some seeds (a posture
+    a cloned policy cannot tell apart); with it they stay near zero and the handover still succeeds."""
+    from pdvla_generate.sim import aloha
+
+    flipped_seed = 1000  # flips without the spring
+    right_rolls = [10, 12]
+    with_spring = aloha.expert_joint_trajectory(cube_pose(flipped_seed))
+    assert np.abs(with_spring[:, right_rolls]).max() < 0.5
+    monkeypatch.setattr(aloha, "WRIST_SPRING", {})
+    without = aloha.expert_joint_trajectory(cube_pose(flipped_seed))
+    assert np.abs(without[:, right_rolls]).max() > 2.5  # negative control

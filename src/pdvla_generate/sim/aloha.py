@@ -18,6 +18,9 @@ and is scored in. Two fixes make the stock welds usable on MuJoCo 3.x:
 * with no ``relpose`` in the XML, MuJoCo takes the weld offset from ``qpos0``, which leaves each
   gripper 13.5 cm behind its mocap; the offset is zeroed, so a waypoint *is* the gripper-link pose.
 
+A third fix keeps the demonstrations learnable: a spring on the right wrist's two roll joints
+(``WRIST_SPRING``) so that every demonstration uses the same one of their equivalent postures.
+
 What the tuning found: segments are eased in and out (a jerk at lift-off lets the cube slip in the
 fingers), the arm lifts only ~30 steps after the close command (the fingers lag it), and the right
 gripper's heading follows its waist at the pick (a fixed heading drives the wrist into a flipped,
@@ -72,6 +75,12 @@ EPISODE_STEPS = 300  # 6 s at 50 Hz, the gym id's time limit
 NATIVE_IMAGE_SIZE = (480, 640)  # the env's own camera resolution, area-resized down to ``image_size``
 
 WELD_SOLIMP = (0.9, 0.95, 0.001)
+# The right wrist's forearm roll and wrist rotate are redundant while the wrist angle is near zero,
+# which it is on the way down: unconstrained, the welded arm drifts into one of three equivalent
+# postures (rolls ~0, or ~+-3.1 rad against each other), 13 of 40 seeds flipped. Behaviour cloning
+# cannot pick a branch that numerical drift picked, so a weak spring (N m / rad) pulls both joints
+# to zero; the weld still sets the pose (100/100 seeds succeed, |roll| < 0.21 rad).
+WRIST_SPRING = {"vx300s_right/forearm_roll": 10.0, "vx300s_right/wrist_rotate": 10.0}
 GRIP_POINT = np.array([0.125, 0.0, 0.0])  # between the finger pads, in the gripper-link frame
 HELD_POINT = np.array([0.133, 0.0, -0.008])  # the lifted cube's centre in the right gripper-link frame
 MEET_POINT = np.array([0.0, 0.5, 0.25])  # the cube's centre at the handover
@@ -207,6 +216,10 @@ def expert_joint_trajectory(cube: np.ndarray, num_steps: int = EPISODE_STEPS) ->
     physics = mujoco.Physics.from_xml_path(str(ASSETS_DIR / "bimanual_viperx_end_effector_transfer_cube.xml"))
     physics.model.eq_solimp[:, :3] = WELD_SOLIMP
     physics.model.eq_data[:, 3:10] = [0, 0, 0, 1, 0, 0, 0]  # no offset between mocap and gripper link
+    for name, stiffness in WRIST_SPRING.items():
+        joint = physics.model.name2id(name, "joint")
+        physics.model.jnt_stiffness[joint] = stiffness
+        physics.model.qpos_spring[physics.model.jnt_qposadr[joint]] = 0.0
     task = TransferCubeEndEffectorTask()
     with physics.reset_context():
         task.initialize_robots(physics)
