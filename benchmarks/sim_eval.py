@@ -10,7 +10,7 @@ from pathlib import Path
 from pdvla_generate.sim.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
-SHIPPED = {"so101": ROOT / "checkpoints" / "so101_pdvla", "aloha": ROOT / "checkpoints" / "aloha_pdvla"}
+SHIPPED = {"so101": ROOT / "checkpoints" / "so101_pdvla_dagger", "aloha": ROOT / "checkpoints" / "aloha_pdvla"}
 
 if __name__ == "__main__":
     args = sys.argv[1:]

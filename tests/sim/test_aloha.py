@@ -115,3 +115,27 @@ def test_wrist_spring_keeps_every_demonstration_in_one_posture(monkeypatch):
     monkeypatch.setattr(aloha, "WRIST_SPRING", {})
     without = aloha.expert_joint_trajectory(cube_pose(flipped_seed))
     assert np.abs(without[:, right_rolls]).max() > 2.5  # negative control
+
+
+def test_expert_label_follows_the_plan_for_the_step_the_episode_is_at():
+    """DAgger's ALOHA labels: the expert's plan for the reset cube, indexed by the episode's step."""
+    from pdvla_generate.sim.aloha import expert_joint_trajectory, make_aloha_env
+
+    env = make_aloha_env()
+    try:
+        with pytest.raises(RuntimeError, match="reset the env"):
+            env.expert_label()
+        env.reset(seed=4)
+        plan = expert_joint_trajectory(cube_pose(4))
+        labels, success = [], False
+        for _ in range(EPISODE_STEPS):
+            labels.append(env.expert_label())
+            info = env.step(labels[-1], render=False)[4]
+            success = success or info["is_success"]
+        np.testing.assert_array_equal(np.stack(labels), plan)
+        assert success
+        env.reset(seed=4)
+        env.step(np.zeros(14), render=False)  # a stray step: the label moves on with the clock, not the state
+        np.testing.assert_array_equal(env.expert_label(), plan[1])
+    finally:
+        env.close()

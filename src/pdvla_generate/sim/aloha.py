@@ -258,6 +258,9 @@ class AlohaTransfer(TaskEnv):
         _fast_rendering(self.physics)
         dm_env = env.unwrapped._env
         dm_env.task.get_observation = partial(_state_only, dm_env.task, image_size=self.image_size)
+        self._cube: np.ndarray | None = None
+        self._plan: np.ndarray | None = None
+        self._step = 0
         self.observation_space = gym.spaces.Dict(
             {
                 "pixels": gym.spaces.Dict({CAMERA: gym.spaces.Box(0, 255, (*self.image_size, 3), np.uint8)}),
@@ -283,11 +286,31 @@ class AlohaTransfer(TaskEnv):
     def is_success(self, reward: float, info: dict[str, Any]) -> bool:
         return reward >= MAX_REWARD
 
+    def expert_label(self) -> np.ndarray:
+        """The expert's action for the current step of this episode (its plan for the reset cube).
+
+        The expert is a time-indexed plan, so the label of any state is the plan's target for the
+        step the episode is at: a policy that lags or strays is pulled back onto the expert's
+        schedule (DAgger's labels). It is planned once per episode, on first use.
+        """
+        if self._cube is None:
+            raise RuntimeError("reset the env before asking for the expert's label")
+        if self._plan is None:
+            self._plan = expert_joint_trajectory(self._cube)
+        return self._plan[min(self._step, len(self._plan) - 1)]
+
+    def step(self, action: np.ndarray, render: bool = True) -> tuple[dict, float, bool, bool, dict]:
+        self._step += 1
+        return super().step(action, render)
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
         """``env.reset(seed=seed)``, raising if the cube is not at ``cube_pose(seed)``."""
         obs, info = super().reset(seed=seed, options=options)
         if seed is not None and not np.allclose(cube_position(self), cube_pose(seed)[:3], atol=1e-6):
             raise RuntimeError("gym_aloha's reset no longer places the cube at sample_box_pose(seed)")
+        placed = self.physics.named.data.qpos["red_box_joint"]  # x y z qw qx qy qz
+        self._cube = np.asarray(cube_pose(seed) if seed is not None else placed, dtype=np.float64)  # as recorded
+        self._plan, self._step = None, 0
         return obs, info
 
 

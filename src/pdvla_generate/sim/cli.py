@@ -26,7 +26,9 @@ from typing import Any
 __all__ = ["ENVS", "SimEnv", "export_lerobot", "main", "train_policy"]
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
-SHIPPED_CHECKPOINT = REPO_ROOT / "checkpoints" / "so101_pdvla"
+# The best closed-loop policy (DAgger on the stateless labeller); ``checkpoints/so101_pdvla`` is the
+# behaviour-cloned one that ``pdvla bench`` and the distilled and draft checkpoints come from.
+SHIPPED_CHECKPOINT = REPO_ROOT / "checkpoints" / "so101_pdvla_dagger"
 
 
 @dataclass(frozen=True)
@@ -93,11 +95,9 @@ def dagger_command(args: argparse.Namespace) -> None:
     from .record import record_dataset
 
     env = sim_env(args.env)
-    if args.env != "so101":
-        raise SystemExit(f"DAgger needs an expert that labels any state; {args.env} has none (so101 has)")
     policy = load_policy(args.policy)
     configure(policy, Setting("jacobi", None, "warm_start", args.n_action_steps))  # the AR actions, faster
-    live = env.make(image_size=args.image_size)
+    live = env.make(**({"image_size": args.image_size} if args.env == "so101" else {}))
     seeds = range(args.first_seed, args.first_seed + args.episodes)
     try:
         summary = record_dataset(
@@ -307,7 +307,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--first-seed", type=int, default=3000, help="keep apart from demonstration and evaluation seeds")
     p.add_argument("--beta", type=float, default=0.0, help="probability of executing the expert's label per step")
     p.add_argument("--n-action-steps", type=int, default=1, help="actions executed per policy call")
-    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--image-size", type=int, default=64, help="so101's camera (aloha records at its own size)")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(run_fn=dagger_command)
     p = sub.add_parser("train", help="train the small VLA (accelerate) and export a LeRobot checkpoint")

@@ -199,7 +199,10 @@ def make_so101_env(image_size: int | None = 64, max_steps: int = MAX_STEPS) -> S
 
 def observation_frame(obs: dict[str, Any]) -> dict[str, np.ndarray]:
     """An env observation under LeRobot's feature names."""
-    frame = {STATE: obs["agent_pos"], ENV_STATE: obs["environment_state"]}
+    frame = {
+        STATE: np.asarray(obs["agent_pos"], np.float32),
+        ENV_STATE: np.asarray(obs["environment_state"], np.float32),
+    }
     frame.update({IMAGE_PREFIX + cam: img for cam, img in obs.get("pixels", {}).items()})
     return frame
 
