@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .episodes import ACTION, Episode
+from .episodes import ACTION, Episode, observation_frame
 from .evaluate import policy_batch
 
 __all__ = ["dagger_episode", "mix_actions"]
@@ -38,8 +38,6 @@ def dagger_episode(policy: Any, env: Any, seed: int, beta: float = 0.0) -> Episo
 
     ``success`` is the rollout's own outcome (what the mixed actions reached), for the summary only.
     """
-    from .so101 import observation_frame
-
     rng = np.random.default_rng(seed)
     policy.reset()
     obs, _ = env.reset(seed=seed)

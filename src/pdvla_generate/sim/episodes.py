@@ -8,10 +8,11 @@ the experts free of any dataset code.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-__all__ = ["ACTION", "ENV_STATE", "IMAGE_PREFIX", "STATE", "Episode"]
+__all__ = ["ACTION", "ENV_STATE", "IMAGE_PREFIX", "STATE", "Episode", "observation_frame"]
 
 ACTION = "action"
 STATE = "observation.state"
@@ -42,3 +43,13 @@ class Episode:
     def cameras(self) -> list[str]:
         """Camera names present in the frames."""
         return [k[len(IMAGE_PREFIX) :] for k in self.frames[0] if k.startswith(IMAGE_PREFIX)] if self.frames else []
+
+
+def observation_frame(obs: dict[str, Any]) -> dict[str, np.ndarray]:
+    """An env observation under LeRobot's feature names."""
+    frame = {
+        STATE: np.asarray(obs["agent_pos"], np.float32),
+        ENV_STATE: np.asarray(obs["environment_state"], np.float32),
+    }
+    frame.update({IMAGE_PREFIX + cam: img for cam, img in obs.get("pixels", {}).items()})
+    return frame

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from .env import TaskEnv
-from .episodes import ACTION, ENV_STATE, IMAGE_PREFIX, STATE, Episode
+from .episodes import ACTION, Episode, observation_frame
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -195,16 +195,6 @@ def make_so101_env(image_size: int | None = 64, max_steps: int = MAX_STEPS) -> S
 
     env = gym.make(ENV_ID, random_block_position=True, action_scale=ACTION_SCALE, max_episode_steps=max_steps)
     return SO101PickPlace(env, image_size=image_size)
-
-
-def observation_frame(obs: dict[str, Any]) -> dict[str, np.ndarray]:
-    """An env observation under LeRobot's feature names."""
-    frame = {
-        STATE: np.asarray(obs["agent_pos"], np.float32),
-        ENV_STATE: np.asarray(obs["environment_state"], np.float32),
-    }
-    frame.update({IMAGE_PREFIX + cam: img for cam, img in obs.get("pixels", {}).items()})
-    return frame
 
 
 EXPERTS = ("controller", "labeller")
