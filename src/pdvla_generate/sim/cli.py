@@ -278,7 +278,13 @@ def demo_command(args: argparse.Namespace) -> None:
     policy = Path(args.policy)
     if not (policy / "config.json").exists():
         raise SystemExit(f"no checkpoint at {policy}; train one: pdvla sim record ... && pdvla sim train ...")
-    settings = [Setting("autoregressive"), Setting("jacobi", None, "random"), Setting("jacobi", None, "warm_start")]
+    settings = [
+        Setting("autoregressive"),
+        Setting("jacobi", None, "random"),
+        Setting("jacobi", None, "warm_start"),
+        Setting("autoregressive", chunk_size=1),  # re-planning every step: the policy's best success rate
+        Setting("jacobi", None, "warm_start", 1, "ngram"),
+    ]
     run_eval([("so101", policy)], range(args.first_seed, args.first_seed + args.episodes), args.out, settings)
 
 
