@@ -124,3 +124,18 @@ def test_failed_dagger_rollouts_are_kept_and_counted(tmp_path, so101_checkpoint)
         env.close()
     assert (summary.episodes, summary.failed, summary.failed_seeds, summary.frames) == (2, 2, [0, 1], 24)
     assert load_lerobot_dataset(tmp_path / "d").meta.total_frames == 24
+
+
+def test_expert_label_needs_a_reset_and_an_expert():
+    import gymnasium as gym
+
+    from pdvla_generate.sim.env import TaskEnv
+
+    env = make_so101_env(None)
+    try:
+        with pytest.raises(RuntimeError, match="reset the env"):
+            env.expert_label()
+    finally:
+        env.close()
+    with pytest.raises(NotImplementedError, match="DAgger needs one"):
+        TaskEnv(gym.make("CartPole-v1")).expert_label()

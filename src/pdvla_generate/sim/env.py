@@ -4,6 +4,7 @@ A ``TaskEnv`` reports ``pixels/<camera>``, ``agent_pos`` and ``environment_state
 ``is_success`` into ``info`` (lerobot-eval counts an episode without that key as a success), names
 its instruction in ``task`` / ``task_description`` (where lerobot-eval looks), and renders only when
 asked: ``step(action, render=False)`` skips the camera when the caller will not read the next frame.
+An env whose expert can label any state implements ``expert_label`` (what ``dagger.py`` records).
 """
 
 from __future__ import annotations
@@ -29,6 +30,10 @@ class TaskEnv(gym.Wrapper):
 
     def is_success(self, reward: float, info: dict[str, Any]) -> bool:
         raise NotImplementedError
+
+    def expert_label(self) -> np.ndarray:
+        """The expert's action for the current state, however the episode got there (DAgger's labels)."""
+        raise NotImplementedError(f"{type(self).__name__} has no expert that labels any state; DAgger needs one")
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
         _, info = self.env.reset(seed=seed, options=options)

@@ -129,6 +129,7 @@ class SO101PickPlace(TaskEnv):
     def __init__(self, env: gym.Env, image_size: int | None = 64) -> None:
         super().__init__(env)
         self.image_size = image_size
+        self.table_z: float | None = None  # set by reset: the block's resting height
         self._renderer: mujoco.Renderer | None = None
         spaces: dict[str, gym.Space] = {
             "agent_pos": gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
@@ -155,6 +156,8 @@ class SO101PickPlace(TaskEnv):
 
     def expert_label(self) -> np.ndarray:
         """The scripted expert's action for the current state, whoever brought the arm here."""
+        if self.table_z is None:
+            raise RuntimeError("reset the env before asking for the expert's label")
         return pick_place_label(*self.expert_inputs(), self.jaw_opening(), self.table_z)
 
     def jaw_opening(self) -> float:
