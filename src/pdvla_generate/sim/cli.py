@@ -69,6 +69,11 @@ def sim_env(name: str) -> SimEnv:
 # --------------------------------------------------------------------------------------------------
 
 
+def print_summary(summary: Any) -> None:
+    """A ``RecordSummary`` as JSON on stdout."""
+    print(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in vars(summary).items()}, indent=2))
+
+
 def record(args: argparse.Namespace) -> None:
     from .record import record_dataset
 
@@ -85,7 +90,7 @@ def record(args: argparse.Namespace) -> None:
     finally:
         if live is not None:
             live.close()
-    print(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in vars(summary).items()}, indent=2))
+    print_summary(summary)
 
 
 def dagger_command(args: argparse.Namespace) -> None:
@@ -106,7 +111,7 @@ def dagger_command(args: argparse.Namespace) -> None:
         )  # fmt: skip
     finally:
         live.close()
-    print(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in vars(summary).items()}, indent=2))
+    print_summary(summary)
 
 
 # --------------------------------------------------------------------------------------------------
