@@ -367,6 +367,27 @@ def test_collator_labels_only_the_chunk(random_policy: VLAPolicy) -> None:
     assert (labels[torch.arange(3), begin] == -100).all() and (labels[torch.arange(3), begin + 1] != -100).all()
 
 
+def test_collator_state_noise_moves_only_the_chosen_state_dims(random_policy: VLAPolicy) -> None:
+    """Noise reaches the state tokens of the noisy dims only; the action labels stay the clean ones."""
+    data = synthetic(4, random_policy.config)
+    state_dim = len(data.samples[0].state)
+    clean = TrainingCollator(random_policy)(data.samples)
+    silent = TrainingCollator(random_policy, state_noise=np.zeros(state_dim))(data.samples)
+    assert all(torch.equal(clean[k], silent[k]) for k in clean)
+    std = np.zeros(state_dim)
+    std[0] = 0.5
+    noisy = TrainingCollator(random_policy, state_noise=std, seed=1)(data.samples)
+    assert torch.equal(noisy["labels"], clean["labels"])
+    changed = (noisy["input_ids"] != clean["input_ids"]).sum(dim=1)
+    assert (changed <= 1).all() and changed.sum() >= 3  # the first state token of (almost) every row
+    again = TrainingCollator(random_policy, state_noise=std, seed=1)(data.samples)
+    assert torch.equal(again["input_ids"], noisy["input_ids"])  # seeded
+    with pytest.raises(ValueError, match="must be >= 0"):
+        TrainingCollator(random_policy, state_noise=-0.1)
+    with pytest.raises(ValueError, match="state_noise has shape"):
+        TrainingCollator(random_policy, state_noise=np.ones(state_dim + 1))(data.samples)
+
+
 def test_data_helpers() -> None:
     trajectory = np.arange(8.0).reshape(4, 2)
     chunks = chunk_actions(trajectory, 3)

@@ -39,7 +39,8 @@ def test_plugin_registers_through_lerobots_discovery():
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [({"decoding": "beam"}, "decoding must be one of"), ({"init": "zeros"}, "init must be one of"),
-     ({"n_action_steps": 6}, "n_action_steps <= chunk_size"), ({"horizon": 0}, "horizon must be >= 1")],
+     ({"n_action_steps": 6}, "n_action_steps <= chunk_size"), ({"horizon": 0}, "horizon must be >= 1"),
+     ({"state_noise": -0.1}, "state_noise is a standard deviation")],
 )  # fmt: skip
 def test_bad_config_is_a_clear_error(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -66,11 +67,13 @@ def test_lerobot_train_then_lerobot_eval(so101_dataset, tmp_path):
     out = tmp_path / "train"
     _run([str(BIN / "lerobot-train"), "--dataset.repo_id=pdvla/test_so101", f"--dataset.root={so101_dataset}",
           "--policy.type=pdvla", "--policy.push_to_hub=false", "--policy.device=cpu", "--policy.text_layers=1",
-          "--policy.text_hidden_size=64", f"--output_dir={out}", "--steps=2", "--batch_size=4", "--env_eval_freq=0",
-          "--save_freq=2", "--log_freq=1", "--num_workers=0", "--wandb.enable=false"], tmp_path)  # fmt: skip
+          "--policy.text_hidden_size=64", "--policy.state_noise=0.05", f"--output_dir={out}", "--steps=2",
+          "--batch_size=4", "--env_eval_freq=0", "--save_freq=2", "--log_freq=1", "--num_workers=0",
+          "--wandb.enable=false"], tmp_path)  # fmt: skip
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
     assert (checkpoint / "model.safetensors").exists() and (checkpoint / "config.json").exists()
-    assert json.loads((checkpoint / "config.json").read_text())["type"] == "pdvla"
+    saved = json.loads((checkpoint / "config.json").read_text())
+    assert saved["type"] == "pdvla" and saved["state_noise"] == 0.05
     _run([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=so101_pdvla", "--env.image_size=32",
           "--env.episode_length=6", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu",
           f"--output_dir={tmp_path / 'eval'}"], tmp_path)  # fmt: skip
@@ -105,6 +108,30 @@ def test_trained_checkpoint_loads_and_decodes_the_same_chunk_both_ways(so101_che
     jacobi, _ = vla.predict_action_chunk(*args, decoding="jacobi", on_malformed="constrained")
     np.testing.assert_array_equal(ar, jacobi)
     assert ar.shape == (5, 4) and np.isfinite(ar).all()
+
+
+def test_state_noise_reaches_training_batches_only(so101_checkpoint, so101_dataset):
+    """``state_noise`` perturbs the state in train mode (the loss moves), never in eval mode; without it
+    train and eval mode give the same loss (the negative control: nothing else is random)."""
+    dataset = load_lerobot_dataset(so101_dataset)
+    batch = _observation(dataset, 20)
+    chunk = samples_from_lerobot(dataset, 5, episodes=[0])[20].actions
+    batch["action"] = torch.as_tensor(chunk, dtype=torch.float32)[None]
+    config = PreTrainedConfig.from_pretrained(str(so101_checkpoint))
+    config.state_noise = 0.5
+
+    def losses(policy: PDVLAPolicy, train: bool) -> list[float]:
+        policy.train(train)
+        with torch.no_grad():
+            return [policy.forward(batch)[0].item() for _ in range(3)]
+
+    noisy = PDVLAPolicy.from_pretrained(str(so101_checkpoint), config=config)
+    clean = losses(noisy, train=False)
+    assert len(set(clean)) == 1
+    perturbed = losses(noisy, train=True)
+    assert len(set(perturbed)) == 3 and clean[0] not in perturbed
+    plain = PDVLAPolicy.from_pretrained(str(so101_checkpoint))
+    assert losses(plain, train=True) == clean
 
 
 def test_select_action_queues_n_action_steps(so101_checkpoint, so101_dataset):

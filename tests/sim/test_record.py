@@ -44,6 +44,21 @@ def test_samples_carry_state_and_action_chunks(so101_dataset):
     assert samples[0].images[0].shape == (32, 32, 3) and samples[0].images[0].dtype == np.uint8
 
 
+def test_state_noise_is_on_the_joints_only(so101_dataset):
+    """Training noise lines up with the state the samples concatenate: joints noisy, the block's position exact."""
+    from pdvla_generate.sim.cli import pdvla_config
+
+    dataset = load_lerobot_dataset(so101_dataset)
+    joints, block = (dataset.meta.features[k]["shape"][0] for k in (STATE, ENV_STATE))
+    config = pdvla_config(dataset, state_noise=0.05)
+    assert config.state_keys == [STATE, ENV_STATE]  # the order samples_from_lerobot concatenates
+    assert config.state_noise_std() == [0.05] * joints + [0.0] * block
+    assert len(config.state_noise_std()) == samples_from_lerobot(dataset, 5, episodes=[0]).states().shape[1]
+    assert pdvla_config(dataset).state_noise_std() is None
+    with pytest.raises(ValueError, match="must be >= 0"):
+        pdvla_config(dataset, state_noise=-1.0)
+
+
 def _fake_episode(seed: int, success: bool) -> Episode:
     frame = {STATE: np.full(3, seed, np.float32), ACTION: np.zeros(2, np.float32)}
     return Episode("task", seed, [dict(frame), dict(frame)], success)

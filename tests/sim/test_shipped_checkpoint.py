@@ -61,3 +61,22 @@ def test_temporal_ensembling_averages_chunks_and_keeps_jacobi_exact():
         assert torch.allclose(policy.select_action(batch), expected, atol=1e-6)
     finally:
         env.close()
+
+
+ALOHA_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "aloha_pdvla"
+
+
+def test_shipped_aloha_checkpoint_transfers_the_cube_with_both_decodings():
+    """A whole 300-step handover (seed 0, one of its successes in the 50-seed evaluation): the policy
+    succeeds, and Jacobi with a warm start gives the AR actions at every step."""
+    pytest.importorskip("gym_aloha")
+    from pdvla_generate.sim.aloha import make_aloha_env
+
+    policy = get_policy_class("pdvla").from_pretrained(str(ALOHA_CHECKPOINT))
+    assert policy.config.state_noise > 0  # trained with noise on the joint state (the recipe)
+    settings = [Setting("autoregressive"), Setting("jacobi", None, "warm_start")]
+    records = evaluate(policy, make_aloha_env, "aloha", settings, [0], progress=False)
+    assert [r["success_rate"] for r in records] == [1.0, 1.0]
+    assert records[1]["same_actions_as_ar"] is True
+    assert records[1]["forward_passes_per_chunk"] < records[0]["forward_passes_per_chunk"] / 3
+    assert sum(p.stat().st_size for p in ALOHA_CHECKPOINT.iterdir()) < 5_000_000

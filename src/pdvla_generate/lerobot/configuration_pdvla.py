@@ -39,6 +39,9 @@ class PDVLAConfig(PreTrainedConfig):
     temporal_ensemble_coeff: when set, the policy decodes a chunk every step and executes the
     exponentially weighted mean of every chunk's prediction for that step (LeRobot's ACT ensembler).
     on_malformed: what a chunk that breaks the action grammar does; the fallback rows are logged.
+    state_noise: training only, the std of Gaussian noise on the robot's state features (type STATE,
+    in their units; ENV features such as an object's position stay exact) in every training batch, so
+    that the clone cannot copy its next action off the exact joint state (``TrainingCollator``).
     """
 
     n_obs_steps: int = 1
@@ -49,6 +52,7 @@ class PDVLAConfig(PreTrainedConfig):
     init: str = "random"
     refine: str = "none"
     temporal_ensemble_coeff: float | None = None  # ACT's temporal ensembling (needs n_action_steps=1)
+    state_noise: float = 0.0
     on_malformed: str = "constrained"  # re-decode a malformed chunk under the action grammar ("raise": error)
     instruction: str = ""  # used when a batch carries no "task"
     n_bins: int = 256
@@ -99,11 +103,23 @@ class PDVLAConfig(PreTrainedConfig):
             raise ValueError(f"pdvla reads one observation per step, got n_obs_steps={self.n_obs_steps}")
         if self.horizon is not None and self.horizon < 1:
             raise ValueError(f"horizon must be >= 1 or None, got {self.horizon}")
+        if self.state_noise < 0:
+            raise ValueError(f"state_noise is a standard deviation and must be >= 0, got {self.state_noise}")
 
     @property
     def state_keys(self) -> list[str]:
         """Proprioception and environment-state inputs, concatenated in this order into the prompt."""
         return [k for k, ft in self.input_features.items() if ft.type.name in ("STATE", "ENV")]
+
+    def state_noise_std(self) -> list[float] | None:
+        """Per-dimension training noise over the concatenated ``state_keys`` (None without noise)."""
+        if not self.state_noise:
+            return None
+        return [
+            self.state_noise if self.input_features[k].type.name == "STATE" else 0.0
+            for k in self.state_keys
+            for _ in range(int(self.input_features[k].shape[0]))
+        ]
 
     @property
     def camera_keys(self) -> list[str]:

@@ -72,6 +72,7 @@ class PDVLAPolicy(PreTrainedPolicy):
         self.vla = VLAPolicy.create(vla_config, normalizer, state_normalizer, texts=texts)
         self.model = self.vla.model
         self.collate = TrainingCollator(self.vla)
+        self.noisy_collate = TrainingCollator(self.vla, config.state_noise_std(), config.seed)
         self.reset()
 
     # ---------------------------------------------------------------- LeRobot interface
@@ -110,8 +111,9 @@ class PDVLAPolicy(PreTrainedPolicy):
         return rows
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Any]]:
-        """Cross-entropy on the action tokens and the end token of each chunk."""
-        inputs = self.collate(self._samples(batch, batch[ACTION]))
+        """Cross-entropy on the action tokens and the end token of each chunk (noisy state in training)."""
+        collate = self.noisy_collate if self.training else self.collate
+        inputs = collate(self._samples(batch, batch[ACTION]))
         labels = inputs.pop("labels")
         device = next(self.model.parameters()).device
         logits = self.model(**{k: v.to(device) for k, v in inputs.items()}).logits

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ENVS", "SimEnv", "export_lerobot", "main", "train_policy"]
+__all__ = ["ENVS", "SimEnv", "export_lerobot", "main", "pdvla_config", "train_policy"]
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 # The best closed-loop policy (DAgger on the stateless labeller); ``checkpoints/so101_pdvla`` is the
@@ -130,10 +130,13 @@ def train_policy(
     vla_overrides: dict[str, Any] | None = None,
     seed: int = 0,
     init_from: str | Path | None = None,
+    state_noise: float = 0.0,
 ) -> Path:
     """Train the small VLA on LeRobotDatasets (same features and task; e.g. clean and DART demonstrations)
     and export it as a LeRobot checkpoint; returns its folder. ``init_from``: fine-tune that trained
-    policy (either folder kind; its vocabulary and statistics are kept) instead of a fresh one."""
+    policy (either folder kind; its vocabulary and statistics are kept) instead of a fresh one.
+    ``state_noise``: std of the Gaussian noise added to the robot's joint state (``observation.state``,
+    not the object's ``environment_state``) in every training batch (see ``TrainingCollator``)."""
     from ..vla.configuration_vla import VLAConfig
     from ..vla.train_vla import VLADataset, train
     from .record import load_lerobot_dataset, samples_from_lerobot
@@ -153,6 +156,7 @@ def train_policy(
         zero_bin=True,
         seed=seed,
     ).replace(**(vla_overrides or {}))
+    noise = pdvla_config(dataset, state_noise=state_noise).state_noise_std()
     start = None
     if init_from is not None:
         from ..bench.vla import load_policy as load_vla
@@ -160,26 +164,31 @@ def train_policy(
         start = load_vla(init_from)[0]
     result = train(
         config, samples, out_dir, steps, lr, batch_size, seed=seed, weight_decay=weight_decay,
-        warmup_steps=min(100, steps // 10), save_every=max(1, steps // 5), policy=start,
+        warmup_steps=min(100, steps // 10), save_every=max(1, steps // 5), policy=start, state_noise=noise,
     )  # fmt: skip
-    return export_lerobot(result.policy, dataset, Path(out_dir) / "lerobot")
+    return export_lerobot(result.policy, dataset, Path(out_dir) / "lerobot", state_noise=state_noise)
 
 
-def export_lerobot(vla: Any, dataset: Any, folder: str | Path, **config: Any) -> Path:
-    """A LeRobot ``pdvla`` checkpoint of a trained ``VLAPolicy`` (written to a temp folder, then renamed)."""
+def pdvla_config(dataset: Any, **config: Any) -> Any:
+    """The ``PDVLAConfig`` of a policy for a LeRobotDataset's features and tasks (``config``: its other fields)."""
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
-    from ..io import atomic_directory
     from ..lerobot.configuration_pdvla import PDVLAConfig
-    from ..lerobot.modeling_pdvla import PDVLAPolicy
-    from ..lerobot.processor_pdvla import make_pdvla_pre_post_processors
 
     features = dataset_to_policy_features(dataset.meta.features)
     outputs = {k: f for k, f in features.items() if k == "action"}
     inputs = {k: f for k, f in features.items() if k != "action"}
     tasks = [str(t) for t in dataset.meta.tasks.index]
-    cfg = PDVLAConfig(input_features=inputs, output_features=outputs, tasks=tasks, device="cpu", **config)
-    policy = PDVLAPolicy.from_vla(vla, cfg)
+    return PDVLAConfig(input_features=inputs, output_features=outputs, tasks=tasks, device="cpu", **config)
+
+
+def export_lerobot(vla: Any, dataset: Any, folder: str | Path, **config: Any) -> Path:
+    """A LeRobot ``pdvla`` checkpoint of a trained ``VLAPolicy`` (written to a temp folder, then renamed)."""
+    from ..io import atomic_directory
+    from ..lerobot.modeling_pdvla import PDVLAPolicy
+    from ..lerobot.processor_pdvla import make_pdvla_pre_post_processors
+
+    policy = PDVLAPolicy.from_vla(vla, pdvla_config(dataset, **config))
     with atomic_directory(folder) as tmp:
         policy.save_pretrained(tmp)
         for pipeline in make_pdvla_pre_post_processors(policy.config):
@@ -191,7 +200,7 @@ def train_command(args: argparse.Namespace) -> None:
     overrides = json.loads(args.vla_config) if args.vla_config else None
     folder = train_policy(
         args.dataset, args.out, args.steps, args.chunk_size, args.batch_size, args.lr, args.weight_decay, overrides,
-        args.seed, args.init_from,
+        args.seed, args.init_from, args.state_noise,
     )  # fmt: skip
     print(f"LeRobot checkpoint: {folder}  (lerobot-eval --policy.path={folder} --env.type=<so101|aloha>_pdvla)")
 
@@ -332,6 +341,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--vla-config", default=None, help="JSON of VLAConfig overrides, e.g. '{\"text_layers\": 2}'")
     p.add_argument("--init-from", type=Path, default=None, help="fine-tune this trained policy instead of a fresh one")
+    p.add_argument(
+        "--state-noise",
+        type=float,
+        default=0.0,
+        help="std of noise on the joint state in training (units of observation.state)",
+    )
     p.set_defaults(run_fn=train_command)
     p = sub.add_parser("distill", help=distill_command.__doc__)
     p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT, help="trained policy (either folder kind)")

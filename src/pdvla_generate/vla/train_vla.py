@@ -139,14 +139,34 @@ def samples_from_arrays(
 
 
 class TrainingCollator:
-    """Samples to a right-padded batch: prompt + action tokens + end token, labels only on the chunk."""
+    """Samples to a right-padded batch: prompt + action tokens + end token, labels only on the chunk.
 
-    def __init__(self, policy: VLAPolicy) -> None:
+    ``state_noise`` (a std per state dimension, in the state's units, or one for all) perturbs the
+    proprioception the model sees while the targets stay the clean actions. A clone that can read
+    its next action off the exact joint state copies its own errors in closed loop; under noise it
+    has to use the task's cues (where the object is) and learns to pull a strayed arm back.
+    """
+
+    def __init__(self, policy: VLAPolicy, state_noise: ArrayLike | None = None, seed: int = 0) -> None:
         self.policy = policy
+        self.state_noise = None if state_noise is None else np.asarray(state_noise, dtype=np.float64)
+        if self.state_noise is not None and (self.state_noise < 0).any():
+            raise ValueError(f"state_noise is a standard deviation and must be >= 0, got {self.state_noise}")
+        self._rng = np.random.default_rng(seed)
+
+    def _states(self, samples: Sequence[VLASample]) -> list[NDArray[np.float64]] | None:
+        if samples[0].state is None:
+            return None
+        states = [np.asarray(s.state, dtype=np.float64) for s in samples]
+        if self.state_noise is None:
+            return states
+        if self.state_noise.ndim and self.state_noise.shape != states[0].shape:
+            raise ValueError(f"state_noise has shape {self.state_noise.shape}, the states {states[0].shape}")
+        return [s + self._rng.standard_normal(s.shape) * self.state_noise for s in states]
 
     def __call__(self, samples: Sequence[VLASample]) -> dict[str, torch.Tensor]:
         chunk_ids = self.policy.chunk_labels(np.stack([np.asarray(s.actions, dtype=np.float64) for s in samples]))
-        states = None if samples[0].state is None else [s.state for s in samples]
+        states = self._states(samples)
         batch = self.policy.processor(
             [s.images for s in samples],
             [s.instruction for s in samples],
@@ -331,6 +351,7 @@ def train(
     policy: VLAPolicy | None = None,
     collate_fn: Callable[[list[Any]], dict[str, Any]] | None = None,
     loss_fn: Callable[[torch.nn.Module, dict[str, Any]], tuple[torch.Tensor, torch.Tensor]] | None = None,
+    state_noise: ArrayLike | None = None,
 ) -> TrainResult:
     """Train for ``steps`` optimizer steps of ``batch_size`` samples; return the trained policy.
 
@@ -340,7 +361,7 @@ def train(
     ``callback(step, {"loss", "accuracy", "lr"})`` runs after each step (and after its checkpoint).
     ``policy`` fine-tunes a trained policy instead of a fresh one (``dataset`` may then hold any items
     that ``collate_fn`` batches); ``loss_fn(model, batch) -> (loss, accuracy)`` replaces the action
-    cross-entropy (see ``distill_vla``).
+    cross-entropy (see ``distill_vla``). ``state_noise``: see ``TrainingCollator``.
     """
     if steps < 0 or batch_size < 1:
         raise ValueError(f"steps must be >= 0 and batch_size >= 1, got {steps} and {batch_size}")
@@ -368,7 +389,10 @@ def train(
     sampler = _StepSampler(
         len(dataset), batch_size, seed, start_step, steps, accelerator.process_index, accelerator.num_processes
     )
-    loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=collate_fn or TrainingCollator(policy))
+    if collate_fn is not None and state_noise is not None:
+        raise ValueError("state_noise applies to the default collator; add the noise in your collate_fn instead")
+    collate_fn = collate_fn or TrainingCollator(policy, state_noise, seed)
+    loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=collate_fn)
     bar = tqdm(
         total=steps, initial=start_step, desc="train VLA", disable=not (progress and accelerator.is_main_process)
     )
