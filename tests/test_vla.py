@@ -445,10 +445,12 @@ def _weights(policy: VLAPolicy) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in policy.model.state_dict().items()}
 
 
-def test_resume_after_interruption_gives_identical_weights(tmp_path: Path) -> None:
+@pytest.mark.parametrize("state_noise", [None, 0.3])
+def test_resume_after_interruption_gives_identical_weights(tmp_path: Path, state_noise: float | None) -> None:
+    """With state noise too: the noise generator is checkpointed, so a resumed run draws the same noise."""
     config = VLAConfig(**SMALL)
     data = synthetic(12, config, seed=4)
-    options = dict(lr=3e-3, batch_size=4, warmup_steps=2, progress=False, save_every=3)
+    options = dict(lr=3e-3, batch_size=4, warmup_steps=2, progress=False, save_every=3, state_noise=state_noise)
     straight = train(config, data, tmp_path / "straight", steps=6, **options)
 
     class Interrupted(Exception):

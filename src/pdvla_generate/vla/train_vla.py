@@ -164,6 +164,13 @@ class TrainingCollator:
             raise ValueError(f"state_noise has shape {self.state_noise.shape}, the states {states[0].shape}")
         return [s + self._rng.standard_normal(s.shape) * self.state_noise for s in states]
 
+    def state_dict(self) -> dict[str, Any]:
+        """The noise generator's state: checkpointed, so that a resumed run draws the noise it would have."""
+        return {"rng": self._rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._rng.bit_generator.state = state["rng"]
+
     def __call__(self, samples: Sequence[VLASample]) -> dict[str, torch.Tensor]:
         chunk_ids = self.policy.chunk_labels(np.stack([np.asarray(s.actions, dtype=np.float64) for s in samples]))
         states = self._states(samples)
@@ -381,17 +388,19 @@ def train(
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
     scheduler = get_scheduler(schedule, optimizer, num_warmup_steps=warmup_steps, num_training_steps=max(1, steps))
     model, optimizer = accelerator.prepare(model, optimizer)
+    if collate_fn is None:
+        collate_fn = TrainingCollator(policy, state_noise, seed)
+    elif state_noise is not None:
+        raise ValueError("state_noise applies to the default collator; add the noise in your collate_fn instead")
     state = _TrainState()
-    accelerator.register_for_checkpointing(scheduler, state)
+    # The noise generator is training state too (registered only with noise, so older checkpoints still load).
+    accelerator.register_for_checkpointing(scheduler, state, *([collate_fn] if state_noise is not None else []))
     if checkpoint is not None:
         accelerator.load_state(str(checkpoint))
     start_step = state.step
     sampler = _StepSampler(
         len(dataset), batch_size, seed, start_step, steps, accelerator.process_index, accelerator.num_processes
     )
-    if collate_fn is not None and state_noise is not None:
-        raise ValueError("state_noise applies to the default collator; add the noise in your collate_fn instead")
-    collate_fn = collate_fn or TrainingCollator(policy, state_noise, seed)
     loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=collate_fn)
     bar = tqdm(
         total=steps, initial=start_step, desc="train VLA", disable=not (progress and accelerator.is_main_process)
