@@ -382,6 +382,12 @@ def test_collator_state_noise_moves_only_the_chosen_state_dims(random_policy: VL
     assert (changed <= 1).all() and changed.sum() >= 3  # the first state token of (almost) every row
     again = TrainingCollator(random_policy, state_noise=std, seed=1)(data.samples)
     assert torch.equal(again["input_ids"], noisy["input_ids"])  # seeded
+    global_rng = TrainingCollator(random_policy, state_noise=std, seed=None)  # torch's global generator
+    torch.manual_seed(3)
+    first = global_rng(data.samples)["input_ids"]
+    assert not torch.equal(global_rng(data.samples)["input_ids"], first) and global_rng.state_dict() == {}
+    torch.manual_seed(3)
+    assert torch.equal(global_rng(data.samples)["input_ids"], first)
     with pytest.raises(ValueError, match="must be >= 0"):
         TrainingCollator(random_policy, state_noise=-0.1)
     with pytest.raises(ValueError, match="state_noise has shape"):

@@ -134,6 +134,34 @@ def test_state_noise_reaches_training_batches_only(so101_checkpoint, so101_datas
     assert losses(plain, train=True) == clean
 
 
+def test_state_noise_resumes_with_lerobots_rng_state(so101_checkpoint, so101_dataset):
+    """lerobot-train checkpoints the global RNG states and restores them on ``--resume`` into a policy built
+    afresh; the noise must continue from there, not restart (a generator seeded in the policy would
+    repeat the first step's noise: the negative control), and it follows ``set_seed``."""
+    from lerobot.utils.random_utils import get_rng_state, set_rng_state, set_seed
+
+    dataset = load_lerobot_dataset(so101_dataset)
+    batch = _observation(dataset, 20)
+    batch["action"] = torch.as_tensor(samples_from_lerobot(dataset, 5, episodes=[0])[20].actions)[None].float()
+    config = PreTrainedConfig.from_pretrained(str(so101_checkpoint))
+    config.state_noise = 0.5
+
+    def step(policy: PDVLAPolicy) -> float:
+        with torch.no_grad():
+            return policy.train().forward(batch)[0].item()
+
+    set_seed(7)
+    first = PDVLAPolicy.from_pretrained(str(so101_checkpoint), config=config)
+    step_1 = step(first)
+    checkpoint = get_rng_state()
+    step_2 = step(first)
+    resumed = PDVLAPolicy.from_pretrained(str(so101_checkpoint), config=config)
+    set_rng_state(checkpoint)
+    assert step(resumed) == step_2 != step_1
+    set_seed(7)
+    assert step(resumed) == step_1
+
+
 def test_select_action_queues_n_action_steps(so101_checkpoint, so101_dataset):
     policy = PDVLAPolicy.from_pretrained(str(so101_checkpoint))
     configure(policy, Setting("jacobi", chunk_size=3))
@@ -186,6 +214,25 @@ def test_eval_command_writes_the_results_contract(so101_checkpoint, tmp_path, mo
         assert (tmp_path / name).stat().st_size > 0
     with pytest.raises(SystemExit):
         cli.main(["eval", "--run", "mars=somewhere", "--out", str(tmp_path)])
+
+
+def test_plots_give_each_run_its_own_panel(tmp_path):
+    """Hz is comparable only within a run, so the plots group records by env, policy and run."""
+    from pdvla_generate.sim.evaluate import plot_results, run_groups
+
+    def record(env, policy, run_id, setting, hz):
+        return {"env": env, "policy": policy, "run_id": run_id, "setting": setting, "success_rate": 0.5, "hz": hz,
+                "tokens_per_s": hz * 4, "tokens_per_s_min": hz, "tokens_per_s_max": hz * 8}  # fmt: skip
+
+    records = [record("so101", "checkpoints/a", "r1", "AR c5", 90.0),
+               record("aloha", "runs/b/lerobot", "r2", "AR c5", 30.0),
+               record("so101", "checkpoints/a", "r1", "Jacobi h21 random c5", 120.0),
+               record("so101", "checkpoints/a", None, "AR c1", 18.0)]  # fmt: skip
+    groups = run_groups(records)
+    assert list(groups) == ["so101 · a · run r1", "aloha · b · run r2", "so101 · a"]
+    assert [r["setting"] for r in groups["so101 · a · run r1"]] == ["AR c5", "Jacobi h21 random c5"]
+    for path in plot_results(records, tmp_path):
+        assert path.stat().st_size > 0 and not list(tmp_path.glob(".*.tmp*"))
 
 
 def test_train_can_fine_tune_a_trained_policy(so101_dataset, so101_checkpoint, tmp_path):

@@ -41,7 +41,8 @@ class PDVLAConfig(PreTrainedConfig):
     on_malformed: what a chunk that breaks the action grammar does; the fallback rows are logged.
     state_noise: training only, the std of Gaussian noise on the robot's state features (type STATE,
     in their units; ENV features such as an object's position stay exact) in every training batch, so
-    that the clone cannot copy its next action off the exact joint state (``TrainingCollator``).
+    that the clone cannot copy its next action off the exact joint state (``TrainingCollator``). It is
+    drawn from torch's global generator, which lerobot-train seeds (``--seed``) and restores on resume.
     """
 
     n_obs_steps: int = 1

@@ -72,7 +72,8 @@ class PDVLAPolicy(PreTrainedPolicy):
         self.vla = VLAPolicy.create(vla_config, normalizer, state_normalizer, texts=texts)
         self.model = self.vla.model
         self.collate = TrainingCollator(self.vla)
-        self.noisy_collate = TrainingCollator(self.vla, config.state_noise_std(), config.seed)
+        # torch's global generator: lerobot-train seeds it and restores it on --resume
+        self.noisy_collate = TrainingCollator(self.vla, config.state_noise_std(), seed=None)
         self.reset()
 
     # ---------------------------------------------------------------- LeRobot interface

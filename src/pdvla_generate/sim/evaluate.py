@@ -213,33 +213,54 @@ def markdown_table(records: Sequence[dict[str, Any]]) -> str:
     return "\n".join(rows) + "\n"
 
 
+def run_groups(records: Sequence[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Records grouped by env, policy and run, in first-seen order: Hz is comparable only within a run
+    (the machine's load changes between runs), so each group gets its own panel."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for r in records:
+        key = f"{r['env']} · {policy_name(r)}" + (f" · run {r['run_id']}" if r.get("run_id") else "")
+        groups.setdefault(key, []).append(r)
+    return groups
+
+
 def plot_results(records: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]:
-    """``sim_eval_success_hz.png`` (bars per setting) and ``sim_eval_speed.png`` (tokens/s min/avg/max)."""
+    """``sim_eval_success_hz.png`` (success and Hz per setting) and ``sim_eval_speed.png`` (tokens/s
+    min/avg/max per setting, the paper's Fig. 4), one panel per run (``run_groups``)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = [f"{r['env']} {policy_name(r)}\n{r['setting']}" for r in records]
-    x = np.arange(len(records))
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(max(6, 1.2 * len(records)), 7), sharex=True)
-    ax1.bar(x, [r["success_rate"] for r in records], color="tab:green")
-    ax1.set_ylabel("success rate")
-    ax1.set_ylim(0, 1.05)
-    ax2.bar(x, [r["hz"] for r in records], color="tab:blue")
-    ax2.set_ylabel("execution frequency (Hz)")
-    ax2.set_xticks(x, labels, rotation=30, ha="right", fontsize=8)
-    fig.tight_layout()
+    groups = run_groups(records)
+    cols = min(3, len(groups))
+    rows = -(-len(groups) // cols)
+    width = max(5.0, 0.75 * max(len(g) for g in groups.values()))
     paths = [out_dir / "sim_eval_success_hz.png", out_dir / "sim_eval_speed.png"]
+
+    fig = plt.figure(figsize=(cols * width, rows * 5.2), layout="constrained")
+    for sub, (title, group) in zip(np.ravel(fig.subfigures(rows, cols, squeeze=False)), groups.items()):
+        top, bottom = sub.subplots(2, 1, sharex=True)
+        x = np.arange(len(group))
+        top.bar_label(top.bar(x, [r["success_rate"] for r in group], color="tab:green"), fmt="%.2f", fontsize=7)
+        top.set(ylabel="success rate", ylim=(0, 1.15))
+        bottom.bar_label(bottom.bar(x, [r["hz"] for r in group], color="tab:blue"), fmt="%.1f", fontsize=7)
+        bottom.margins(y=0.12)
+        bottom.set_ylabel("execution frequency (Hz)")
+        bottom.set_xticks(x, [r["setting"] for r in group], rotation=35, ha="right", fontsize=8)
+        sub.suptitle(title, fontsize=9)
     atomic_save_figure(fig, paths[0])
-    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(records)), 4))
-    avg = np.array([r["tokens_per_s"] for r in records])
-    low = avg - np.array([r["tokens_per_s_min"] for r in records])
-    high = np.array([r["tokens_per_s_max"] for r in records]) - avg
-    ax.errorbar(x, avg, yerr=np.stack([low, high]), fmt="o", capsize=6)
-    ax.set_xticks(x, labels, rotation=30, ha="right", fontsize=8)
-    ax.set_ylabel("decoding speed (tokens/s): min / avg / max")
-    fig.tight_layout()
+
+    fig = plt.figure(figsize=(cols * width, rows * 3.8), layout="constrained")
+    for sub, (title, group) in zip(np.ravel(fig.subfigures(rows, cols, squeeze=False)), groups.items()):
+        ax = sub.subplots()
+        x = np.arange(len(group))
+        avg = np.array([r["tokens_per_s"] for r in group])
+        low = avg - np.array([r["tokens_per_s_min"] for r in group])
+        high = np.array([r["tokens_per_s_max"] for r in group]) - avg
+        ax.errorbar(x, avg, yerr=np.stack([low, high]), fmt="o", capsize=6)
+        ax.set_xticks(x, [r["setting"] for r in group], rotation=35, ha="right", fontsize=8)
+        ax.set_ylabel("tokens/s: min / avg / max")
+        sub.suptitle(title, fontsize=9)
     atomic_save_figure(fig, paths[1])
     return paths
 

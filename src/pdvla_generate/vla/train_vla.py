@@ -145,14 +145,23 @@ class TrainingCollator:
     proprioception the model sees while the targets stay the clean actions. A clone that can read
     its next action off the exact joint state copies its own errors in closed loop; under noise it
     has to use the task's cues (where the object is) and learns to pull a strayed arm back.
+
+    The noise comes from a generator of its own (``seed``, checkpointed through ``state_dict``), or with
+    ``seed=None`` from torch's global generator: a trainer that seeds and checkpoints the global
+    state (``lerobot-train``) then resumes the noise stream instead of restarting it.
     """
 
-    def __init__(self, policy: VLAPolicy, state_noise: ArrayLike | None = None, seed: int = 0) -> None:
+    def __init__(self, policy: VLAPolicy, state_noise: ArrayLike | None = None, seed: int | None = 0) -> None:
         self.policy = policy
         self.state_noise = None if state_noise is None else np.asarray(state_noise, dtype=np.float64)
         if self.state_noise is not None and (self.state_noise < 0).any():
             raise ValueError(f"state_noise is a standard deviation and must be >= 0, got {self.state_noise}")
-        self._rng = np.random.default_rng(seed)
+        self._rng = None if seed is None else np.random.default_rng(seed)
+
+    def _normal(self, shape: tuple[int, ...]) -> NDArray[np.float64]:
+        if self._rng is None:
+            return torch.randn(shape, dtype=torch.float64).numpy()
+        return self._rng.standard_normal(shape)
 
     def _states(self, samples: Sequence[VLASample]) -> list[NDArray[np.float64]] | None:
         if samples[0].state is None:
@@ -162,14 +171,15 @@ class TrainingCollator:
             return states
         if self.state_noise.ndim and self.state_noise.shape != states[0].shape:
             raise ValueError(f"state_noise has shape {self.state_noise.shape}, the states {states[0].shape}")
-        return [s + self._rng.standard_normal(s.shape) * self.state_noise for s in states]
+        return [s + self._normal(s.shape) * self.state_noise for s in states]
 
     def state_dict(self) -> dict[str, Any]:
         """The noise generator's state: checkpointed, so that a resumed run draws the noise it would have."""
-        return {"rng": self._rng.bit_generator.state}
+        return {} if self._rng is None else {"rng": self._rng.bit_generator.state}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self._rng.bit_generator.state = state["rng"]
+        if self._rng is not None:
+            self._rng.bit_generator.state = state["rng"]
 
     def __call__(self, samples: Sequence[VLASample]) -> dict[str, torch.Tensor]:
         chunk_ids = self.policy.chunk_labels(np.stack([np.asarray(s.actions, dtype=np.float64) for s in samples]))
