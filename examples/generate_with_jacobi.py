@@ -30,7 +30,7 @@ def load(
 
     tokenizer = AutoTokenizer.from_pretrained(tokenizer_path or model_path)
     model = AutoModelForCausalLM.from_pretrained(model_path, dtype=torch.float32)
-    inputs = dict(tokenizer(prompt, return_tensors="pt"))
+    inputs = dict(tokenizer(prompt, return_tensors="pt", return_token_type_ids=False))
     if inputs["input_ids"].shape[-1] == 0:
         raise SystemExit(f"the tokenizer of {tokenizer_path or model_path} turns {prompt!r} into no tokens")
     return model.eval(), inputs
