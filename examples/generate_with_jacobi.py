@@ -1,8 +1,9 @@
 """Jacobi decoding as a drop-in for ``model.generate``: same tokens as greedy, fewer sequential passes.
 
-Runs on any causal LM or vision-language model of transformers. With no arguments it builds a small,
-randomly initialised Llama from a config (offline); pass ``--model <local folder>`` for your own
-checkpoint (``AutoModelForCausalLM`` + ``AutoTokenizer``), and ``--prompt`` for its text.
+Runs on any causal LM of transformers (a vision-language model takes its processor's inputs the same
+way). With no arguments it builds a small, randomly initialised Llama from a config (offline): a random
+model has nothing to predict, so it converges as slowly as AR. Pass ``--model <local folder>`` for your
+own checkpoint (``AutoModelForCausalLM`` + ``AutoTokenizer``) and ``--prompt`` for its text.
 
     python examples/generate_with_jacobi.py
     python examples/generate_with_jacobi.py --model path/to/model --prompt "In: What action should" --horizon 16

@@ -223,6 +223,18 @@ def run_groups(records: Sequence[dict[str, Any]]) -> dict[str, list[dict[str, An
     return groups
 
 
+def _run_panels(plt: Any, groups: dict[str, list[dict[str, Any]]], panel_height: float) -> tuple[Any, list]:
+    """A figure with one titled subfigure per run group (three across), paired with its records."""
+    cols = min(3, len(groups))
+    rows = -(-len(groups) // cols)
+    width = max(5.0, 0.75 * max(len(g) for g in groups.values()))
+    fig = plt.figure(figsize=(cols * width, rows * panel_height), layout="constrained")
+    panels = list(zip(np.ravel(fig.subfigures(rows, cols, squeeze=False)), groups.values()))
+    for (sub, _), title in zip(panels, groups):
+        sub.suptitle(title, fontsize=9)
+    return fig, panels
+
+
 def plot_results(records: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]:
     """``sim_eval_success_hz.png`` (success and Hz per setting) and ``sim_eval_speed.png`` (tokens/s
     min/avg/max per setting, the paper's Fig. 4), one panel per run (``run_groups``)."""
@@ -232,13 +244,10 @@ def plot_results(records: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]
     import matplotlib.pyplot as plt
 
     groups = run_groups(records)
-    cols = min(3, len(groups))
-    rows = -(-len(groups) // cols)
-    width = max(5.0, 0.75 * max(len(g) for g in groups.values()))
     paths = [out_dir / "sim_eval_success_hz.png", out_dir / "sim_eval_speed.png"]
 
-    fig = plt.figure(figsize=(cols * width, rows * 5.2), layout="constrained")
-    for sub, (title, group) in zip(np.ravel(fig.subfigures(rows, cols, squeeze=False)), groups.items()):
+    fig, panels = _run_panels(plt, groups, 5.2)
+    for sub, group in panels:
         top, bottom = sub.subplots(2, 1, sharex=True)
         x = np.arange(len(group))
         top.bar_label(top.bar(x, [r["success_rate"] for r in group], color="tab:green"), fmt="%.2f", fontsize=7)
@@ -247,11 +256,10 @@ def plot_results(records: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]
         bottom.margins(y=0.12)
         bottom.set_ylabel("execution frequency (Hz)")
         bottom.set_xticks(x, [r["setting"] for r in group], rotation=35, ha="right", fontsize=8)
-        sub.suptitle(title, fontsize=9)
     atomic_save_figure(fig, paths[0])
 
-    fig = plt.figure(figsize=(cols * width, rows * 3.8), layout="constrained")
-    for sub, (title, group) in zip(np.ravel(fig.subfigures(rows, cols, squeeze=False)), groups.items()):
+    fig, panels = _run_panels(plt, groups, 3.8)
+    for sub, group in panels:
         ax = sub.subplots()
         x = np.arange(len(group))
         avg = np.array([r["tokens_per_s"] for r in group])
@@ -260,7 +268,6 @@ def plot_results(records: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]
         ax.errorbar(x, avg, yerr=np.stack([low, high]), fmt="o", capsize=6)
         ax.set_xticks(x, [r["setting"] for r in group], rotation=35, ha="right", fontsize=8)
         ax.set_ylabel("tokens/s: min / avg / max")
-        sub.suptitle(title, fontsize=9)
     atomic_save_figure(fig, paths[1])
     return paths
 
