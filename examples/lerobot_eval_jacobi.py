@@ -23,6 +23,7 @@ from lerobot.scripts.lerobot_eval import eval_policy
 from lerobot.utils.import_utils import register_third_party_plugins
 
 from pdvla_generate.lerobot import SO101PDVLAEnv
+from pdvla_generate.sim.evaluate import chunk_compute_s
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "so101_pdvla_dagger"
 
@@ -35,7 +36,7 @@ def run(policy: Any, env: Any, processors: tuple[Any, ...], seeds: range) -> dic
         successes.append(info["per_episode"][0]["success"])
         actions.append(info["episodes"]["action"].numpy())
         chunks += policy.decode_log
-    compute = sum(c["prefill_time_s"] + c["decode_time_s"] + c["detokenize_time_s"] for c in chunks)
+    compute = sum(chunk_compute_s(c) for c in chunks)
     return {
         "success": float(np.mean(successes)),
         "hz": sum(len(a) for a in actions) / compute,

@@ -26,6 +26,7 @@ from ..io import atomic_save_figure, atomic_write_json, atomic_write_text
 __all__ = [
     "EpisodeResult",
     "Setting",
+    "chunk_compute_s",
     "default_settings",
     "evaluate",
     "markdown_table",
@@ -122,15 +123,20 @@ def rollout(policy: Any, env: Any, seed: int) -> EpisodeResult:
     return EpisodeResult(seed, success, len(actions), np.stack(actions), list(policy.decode_log))
 
 
+def chunk_compute_s(chunk: dict[str, Any]) -> float:
+    """Policy compute of one decoded chunk (prefill, decoding, detokenising): the time Hz is counted over."""
+    return chunk["prefill_time_s"] + chunk["decode_time_s"] + chunk["detokenize_time_s"]
+
+
 def summarize(
     env_name: str, setting: Setting, results: Sequence[EpisodeResult], reference: Sequence[EpisodeResult] | None
 ) -> dict[str, Any]:
     """One ``sim_eval.json`` record from the episodes of a setting (``reference``: AR, same seeds)."""
     chunks = [c for r in results for c in r.chunks]
-    compute = sum(c["prefill_time_s"] + c["decode_time_s"] + c["detokenize_time_s"] for c in chunks)
+    compute = sum(chunk_compute_s(c) for c in chunks)
     tokens = sum(c["new_tokens"] * c["batch_size"] for c in chunks)
     delivered = sum(r.length for r in results)
-    per_chunk = [c["new_tokens"] / (c["prefill_time_s"] + c["decode_time_s"] + c["detokenize_time_s"]) for c in chunks]
+    per_chunk = [c["new_tokens"] / chunk_compute_s(c) for c in chunks]
     same = None
     if setting.decoding == "jacobi" and reference is not None:
         same = all(
@@ -229,9 +235,10 @@ def _run_panels(plt: Any, groups: dict[str, list[dict[str, Any]]], panel_height:
     rows = -(-len(groups) // cols)
     width = max(5.0, 0.75 * max(len(g) for g in groups.values()))
     fig = plt.figure(figsize=(cols * width, rows * panel_height), layout="constrained")
-    panels = list(zip(np.ravel(fig.subfigures(rows, cols, squeeze=False)), groups.values()))
-    for (sub, _), title in zip(panels, groups):
+    panels = []
+    for sub, (title, group) in zip(np.ravel(fig.subfigures(rows, cols, squeeze=False)), groups.items()):
         sub.suptitle(title, fontsize=9)
+        panels.append((sub, group))
     return fig, panels
 
 
