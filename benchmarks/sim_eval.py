@@ -5,12 +5,11 @@ and writes ``benchmarks/results/sim_eval.{json,md}`` and the PNG plots. Run it i
 """
 
 import sys
-from pathlib import Path
 
+from pdvla_generate.shipped import checkpoint_path
 from pdvla_generate.sim.cli import main
 
-ROOT = Path(__file__).resolve().parents[1]
-SHIPPED = {"so101": ROOT / "checkpoints" / "so101_pdvla_dagger", "aloha": ROOT / "checkpoints" / "aloha_pdvla"}
+SHIPPED = {"so101": checkpoint_path("so101_pdvla_dagger"), "aloha": checkpoint_path("aloha_pdvla")}
 
 if __name__ == "__main__":
     args = sys.argv[1:]

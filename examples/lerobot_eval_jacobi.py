@@ -23,9 +23,10 @@ from lerobot.scripts.lerobot_eval import eval_policy
 from lerobot.utils.import_utils import register_third_party_plugins
 
 from pdvla_generate.lerobot import SO101PDVLAEnv
+from pdvla_generate.shipped import checkpoint_path
 from pdvla_generate.sim.evaluate import chunk_compute_s
 
-CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "so101_pdvla_dagger"
+CHECKPOINT = checkpoint_path("so101_pdvla_dagger")
 
 
 def run(policy: Any, env: Any, processors: tuple[Any, ...], seeds: range) -> dict[str, Any]:

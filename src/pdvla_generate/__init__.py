@@ -2,7 +2,7 @@
 
 from importlib import resources
 
-from .api import DECODINGS, JacobiGenerationMixin, disable, enable, is_enabled, last_stats
+from .api import DECODINGS, JacobiGenerationMixin, disable, enable, install_enable_hint, is_enabled, last_stats
 from .cache import CacheRollbackError
 from .guesses import NgramPool, StepExtrapolation, make_initial_guess
 from .jacobi import accepted_length, jacobi_generate
@@ -10,6 +10,8 @@ from .sampling import GumbelNoise, sampling_processors
 from .stats import JacobiDecoderOnlyOutput, JacobiStats
 
 __version__ = "0.1.0"
+
+install_enable_hint()
 
 __all__ = [
     "DECODINGS",

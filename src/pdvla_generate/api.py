@@ -20,10 +20,19 @@ from .jacobi import JACOBI_KWARGS, jacobi_generate
 from .openvla import language_model_generate, select_block_forward
 from .stats import last_stats
 
-__all__ = ["DECODINGS", "JacobiGenerationMixin", "enable", "disable", "generate", "is_enabled", "last_stats"]
+__all__ = [
+    "DECODINGS",
+    "JacobiGenerationMixin",
+    "RoutedGenerate",
+    "enable",
+    "disable",
+    "generate",
+    "install_enable_hint",
+    "is_enabled",
+    "last_stats",
+]
 
 DECODINGS = ("autoregressive", "jacobi")
-_ORIGINAL = "_pdvla_original_generate"
 
 
 def generate(
@@ -78,44 +87,92 @@ def _stop_strings_as_criteria(model: Any, kwargs: dict) -> dict:
     return {**kwargs, "stopping_criteria": criteria}
 
 
+class RoutedGenerate:
+    """The ``generate`` that :func:`enable` puts on a model: a plain object, not a closure.
+
+    It holds the model it belongs to as an attribute, so ``copy.deepcopy`` of the model maps it to
+    the copy (the copy decodes with its own weights) and pickling / ``torch.save`` stores it with the
+    model. ``previous`` is an instance-level ``generate`` the model had before (usually None: the class's).
+    """
+
+    def __init__(self, model: Any, route: str, previous: Any = None) -> None:
+        self.model = model
+        self.route = route
+        self.previous = previous
+
+    def stock(self) -> Any:
+        """The model's own generate, bound to the model this object now belongs to."""
+        return self.previous if self.previous is not None else types.MethodType(type(self.model).generate, self.model)
+
+    def __call__(self, *args: Any, decoding: str = "autoregressive", **kwargs: Any) -> Any:
+        return generate(
+            self.model, *args, decoding=decoding, stock_generate=self.stock(), block_forward=self.route, **kwargs
+        )
+
+    def __repr__(self) -> str:
+        return f"<pdvla_generate generate of {type(self.model).__name__} (block_forward={self.route!r})>"
+
+
 def enable(model: Any, block_forward: str | None = None) -> Any:
     """Give ``model.generate`` a ``decoding`` keyword and return the same model.
 
     ``block_forward`` picks the forward that verifies Jacobi windows: "model" (the model's own, through
     generate's custom_generate hook), "language_model" (OpenVLA-shaped models, whose forward takes one
     token per cached step) or None: "language_model" for models with ``predict_action`` and a
-    ``language_model`` submodule, else "model".
+    ``language_model`` submodule, else "model". The enabled model deep-copies, pickles and saves like
+    a stock one (see :class:`RoutedGenerate`).
     """
     if not hasattr(model, "generate"):
         raise TypeError(f"{type(model).__name__} has no generate(); enable() expects a transformers generative model")
     route = select_block_forward(model, block_forward)
-    if is_enabled(model):
-        disable(model)
-    original = model.generate
-
-    def routed(*args: Any, decoding: str = "autoregressive", **kwargs: Any) -> Any:
-        return generate(model, *args, decoding=decoding, stock_generate=original, block_forward=route, **kwargs)
-
-    routed.__doc__ = f"{original.__doc__ or ''}\n\ndecoding: 'autoregressive' (stock) or 'jacobi' (pdvla_generate)."
-    setattr(model, _ORIGINAL, original)
-    model.generate = routed
+    disable(model)
+    model.generate = RoutedGenerate(model, route, previous=vars(model).get("generate"))
     return model
 
 
 def disable(model: Any) -> Any:
     """Undo :func:`enable` and return the same model."""
-    if is_enabled(model):
-        original = getattr(model, _ORIGINAL)
-        delattr(model, _ORIGINAL)
-        if getattr(original, "__self__", None) is model and "generate" in vars(model):
+    routed = vars(model).get("generate") if hasattr(model, "__dict__") else None
+    if isinstance(routed, RoutedGenerate):
+        if routed.previous is None:
             del model.generate
         else:
-            model.generate = original
+            model.generate = routed.previous
     return model
 
 
 def is_enabled(model: Any) -> bool:
-    return hasattr(model, _ORIGINAL)
+    return hasattr(model, "__dict__") and isinstance(vars(model).get("generate"), RoutedGenerate)
+
+
+def _with_enable_hint(validate: Any) -> Any:
+    """Wrap generate's keyword check so that ``decoding=`` on a model never enabled says what to do.
+
+    Only the error message changes: a stock model's generate rejects ``decoding`` with "model_kwargs are
+    not used by the model", which does not mention :func:`enable`.
+    """
+
+    def checked(self: Any, model_kwargs: dict[str, Any]) -> Any:
+        try:
+            return validate(self, model_kwargs)
+        except ValueError as err:
+            ours = [k for k in ("decoding", *JACOBI_KWARGS) if k in model_kwargs]
+            if not ours:
+                raise
+            raise ValueError(
+                f"{err}\n{ours} are pdvla_generate keywords: call pdvla_generate.enable(model) once before "
+                "generate, or pass custom_generate=pdvla_generate.jacobi_generate (without decoding=)."
+            ) from err
+
+    checked._pdvla_hint = True  # type: ignore[attr-defined]
+    return checked
+
+
+def install_enable_hint() -> None:
+    """Install :func:`_with_enable_hint` on transformers' ``GenerationMixin`` once (idempotent)."""
+    validate = getattr(GenerationMixin, "_validate_model_kwargs", None)
+    if validate is not None and not getattr(validate, "_pdvla_hint", False):
+        GenerationMixin._validate_model_kwargs = _with_enable_hint(validate)
 
 
 class JacobiGenerationMixin:

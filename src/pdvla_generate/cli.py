@@ -1,31 +1,49 @@
-"""``pdvla`` command line: ``pdvla bench ...``, ``pdvla demo`` and ``pdvla sim ...`` (needs the robot extras)."""
+"""``pdvla`` command line: ``pdvla bench ...``, ``pdvla demo``, ``pdvla checkpoints`` and ``pdvla sim ...``
+(the last needs the robot extras)."""
 
 from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
 
-COMMANDS = ("bench", "demo", "sim")
+COMMANDS = {
+    "bench": "decoding-speed benchmarks (pdvla bench --help lists its subcommands)",
+    "demo": "Jacobi against greedy generate on tiny built-in models, token for token",
+    "checkpoints": "where the shipped checkpoints are installed",
+    "sim": "LeRobot + MuJoCo: record, train, evaluate, the closed-loop demo (needs .venv-sim)",
+}
+
+
+def listing(commands: dict[str, str], prefix: str = "") -> str:
+    """One aligned line per command and what it does, for help texts."""
+    width = max(len(prefix + name) for name in commands) + 2
+    return "\n".join(f"  {prefix + name:{width}s}{what}" for name, what in commands.items())
+
+
+def usage() -> str:
+    return (
+        f"usage: pdvla <command> [options]   (pdvla <command> --help for its options)\n\ncommands:\n{listing(COMMANDS)}"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
-        print(f"usage: pdvla {{{','.join(COMMANDS)}}} [options]   (pdvla <command> --help for its options)")
-        return 0 if not argv or argv[0] in ("-h", "--help") else 2
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return 0
     command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        print(f"pdvla: unknown command {command!r}\n\n{usage()}", file=sys.stderr)
+        return 2
     if command == "bench":
-        from .bench import main as bench_main
-
-        bench_main(rest)
+        from .bench import main as run
     elif command == "sim":
-        from .sim.cli import main as sim_main
-
-        sim_main(rest)
+        from .sim.cli import main as run
+    elif command == "checkpoints":
+        from .shipped import main as run
     else:
-        from .demo import main as demo_main
-
-        demo_main(rest)
+        from .demo import main as run
+    run(rest)
     return 0
 
 

@@ -30,6 +30,7 @@ __all__ = [
     "accepted_length",
     "check_horizon",
     "check_generation_config",
+    "check_refine",
     "decode_blocks",
     "finish",
     "JACOBI_KWARGS",
@@ -64,6 +65,20 @@ def check_generation_config(generation_config: Any) -> None:
         raise ValueError("greedy decoding returns one sequence per prompt: set num_return_sequences=1")
 
 
+def check_refine(refine: Any) -> None:
+    """``refine`` is a Refiner object; the policy config's names ("ngram", ...) are not accepted here."""
+    if refine is None or callable(refine):
+        return
+    hint = ""
+    if isinstance(refine, str):
+        hint = (
+            f" The name {refine!r} is the LeRobot policy config's spelling (PDVLAConfig.refine); in generate pass "
+            "an object, e.g. pool = pg.NgramPool() kept across calls (pool.observe(tokens) after each chunk) and "
+            "refine=pool, or pg.StepExtrapolation(...)."
+        )
+    raise TypeError(f"refine must be a Refiner (a callable such as pg.NgramPool()), got {refine!r}.{hint}")
+
+
 @dataclass
 class JacobiOptions:
     """The keywords Jacobi decoding adds to generate (see :func:`jacobi_generate`); none changes the output."""
@@ -74,6 +89,9 @@ class JacobiOptions:
     seed: int | None = None
     generator: torch.Generator | None = None
     refine: Refiner | None = None
+
+    def __post_init__(self) -> None:
+        check_refine(self.refine)
 
     @classmethod
     def pop_from(cls, kwargs: dict) -> JacobiOptions:
@@ -142,6 +160,7 @@ def jacobi_generate(
     start = time.perf_counter()
     generation_config = generation_config if generation_config is not None else model.generation_config
     check_generation_config(generation_config)
+    check_refine(refine)
     logits_processor = logits_processor if logits_processor is not None else LogitsProcessorList()
     logits_processor = add_sampling_noise(logits_processor, generation_config, input_ids.shape[1], seed)
     stopping_criteria = stopping_criteria if stopping_criteria is not None else StoppingCriteriaList()

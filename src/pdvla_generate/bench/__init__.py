@@ -10,17 +10,32 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from .machine import machine_info
+from .machine import machine_info, pin_threads
 
 __all__ = ["SUBCOMMANDS", "machine_info", "main"]
 
-SUBCOMMANDS = ("vla", "scaling", "model", "pi0_fast")
+SUBCOMMANDS = {
+    "vla": "the trained VLA on replayed observations: AR, Jacobi, prompt lookup, assisted (the default)",
+    "scaling": "the cost of one pass per block size, and a 7B projection",
+    "model": "any local causal LM folder, or a tiny built-in one, on synthetic prompts",
+    "pi0_fast": "LeRobot's pi0_fast, AR against Jacobi (needs .venv-sim)",
+}
+
+
+def overview() -> str:
+    from ..cli import listing
+
+    return f"subcommands (pdvla bench <subcommand> --help for its options):\n{listing(SUBCOMMANDS, 'pdvla bench ')}"
 
 
 def main(argv: Sequence[str] | None = None) -> object:
-    """``pdvla bench [vla|scaling|model] [options]``; without a subcommand, the VLA benchmark."""
+    """``pdvla bench [vla|scaling|model|pi0_fast] [options]``; without a subcommand, the VLA benchmark."""
     argv = list(argv or [])
+    if argv and argv[0] in ("-h", "--help"):
+        print(overview() + "\n")
     command = argv.pop(0) if argv and argv[0] in SUBCOMMANDS else "vla"
+    if not any(a in ("-h", "--help") for a in argv):
+        pin_threads()
     if command == "scaling":
         from .scaling import main as run
     elif command == "model":

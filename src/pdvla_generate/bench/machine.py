@@ -9,7 +9,24 @@ from typing import Any
 
 import torch
 
-__all__ = ["machine_info", "timed"]
+__all__ = ["THREADS_VARIABLE", "machine_info", "pin_threads", "timed"]
+
+THREADS_VARIABLE = "PDVLA_TORCH_THREADS"
+
+
+def pin_threads(default: int = 1) -> int:
+    """Fix torch's intra-op threads before anything is timed, and say so; returns the count.
+
+    With torch's default (one thread per core) on a loaded 2-core machine the threads fight the
+    other load and every figure collapses 25-50x, Jacobi's windows more than AR's single tokens.
+    One thread is the default for the small models here; ``PDVLA_TORCH_THREADS=N`` overrides it.
+    """
+    text = os.environ.get(THREADS_VARIABLE, str(default))
+    if not text.isdigit() or int(text) < 1:
+        raise SystemExit(f"{THREADS_VARIABLE} must be a positive integer, got {text!r}")
+    torch.set_num_threads(int(text))
+    print(f"torch threads: {torch.get_num_threads()} (pinned; set {THREADS_VARIABLE}=N to change)", flush=True)
+    return torch.get_num_threads()
 
 
 def machine_info() -> dict[str, Any]:

@@ -25,6 +25,7 @@ from tqdm.auto import tqdm
 from ..cache import rollback
 from ..compat import cache_key
 from ..io import atomic_write_json, atomic_write_text
+from ..shipped import display_path
 from .machine import machine_info, timed
 
 __all__ = [
@@ -242,8 +243,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     vla_cost, prompt_length = _vla_curve(args.policy, blocks, args.repeats, progress)
     curves: dict[str, dict[int, float]] = {"small_vla_cpu": vla_cost}
     assumptions = [
-        f"small_vla_cpu: the trained VLA's language model and LM head ({args.policy}), measured on a warm cache "
-        f"of its {prompt_length}-token prompt; median of {args.repeats} rounds",
+        f"small_vla_cpu: the trained VLA's language model and LM head ({display_path(args.policy)}), measured on a "
+        f"warm cache of its {prompt_length}-token prompt; median of {args.repeats} rounds",
     ]
     seven_b = None
     if not args.skip_7b:

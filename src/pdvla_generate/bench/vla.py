@@ -27,6 +27,8 @@ from tqdm.auto import tqdm
 
 from ..guesses import NgramPool, StepExtrapolation
 from ..io import atomic_write_json, atomic_write_text
+from ..shipped import checkpoint_path, display_path
+from ..sim.cli import dataset_root
 from ..vla.modeling_vla import VLAPolicy, _ForwardClock, shifted_chunk, warm_start_ids
 from .machine import machine_info, timed
 from .methods import Assisted, Context, Decoder, Greedy, Jacobi, PromptLookup
@@ -34,9 +36,8 @@ from .scaling import window_sizes
 
 __all__ = ["Observation", "Trial", "load_policy", "replay_observations", "run", "summarise", "warm_starts", "main"]
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
-SHIPPED = REPO_ROOT / "checkpoints" / "so101_pdvla"
-SHIPPED_DRAFT = REPO_ROOT / "checkpoints" / "so101_pdvla_draft"
+SHIPPED = checkpoint_path("so101_pdvla")
+SHIPPED_DRAFT = checkpoint_path("so101_pdvla_draft")
 POLICY_NAME = "pdvla_small_vla"
 
 
@@ -357,14 +358,6 @@ def write_report(report: dict[str, Any], out: Path, variant: str = "base") -> li
     return paths
 
 
-def shown(path: Path) -> str:
-    """A path as results files show it: relative to the repository when inside it."""
-    try:
-        return str(Path(path).resolve().relative_to(REPO_ROOT))
-    except ValueError:
-        return str(path)
-
-
 def _int_list(text: str, policy: VLAPolicy) -> list[int]:
     """Horizons, where ``D`` is the action dimension and ``l`` the chunk's generated tokens (m*D + 1)."""
     names = {"D": policy.config.action_dim, "l": policy.chunk_format.n_action_tokens + 1}
@@ -402,7 +395,9 @@ def variants(text: str, policy: VLAPolicy, horizon: int) -> list[Jacobi]:
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="pdvla bench", description=__doc__)
     p.add_argument("--policy", type=Path, default=SHIPPED, help="VLAPolicy folder or LeRobot pdvla checkpoint")
-    p.add_argument("--dataset", type=Path, required=True, help="LeRobotDataset root to replay observations from")
+    p.add_argument(
+        "--dataset", type=dataset_root, required=True, help="LeRobotDataset root to replay observations from"
+    )
     p.add_argument("--draft", type=Path, default=SHIPPED_DRAFT, help="smaller VLA for assisted generation")
     p.add_argument("--no-draft", action="store_true", help="skip assisted generation")
     p.add_argument("--horizons", default="D,16,l", help="Jacobi block sizes; D and l name the paper's {7, 37}")
@@ -442,24 +437,25 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         draft, _, _ = load_policy(args.draft)
         check_draft(policy, draft)
         decoders.append(Assisted(draft.model, name=args.draft.name))
-        draft_info = {"path": shown(args.draft), "parameters": sum(p.numel() for p in draft.model.parameters())}
+        draft_info = {"path": display_path(args.draft), "parameters": sum(p.numel() for p in draft.model.parameters())}
     every = executed
     observations = replay_observations(args.dataset, m, state_keys, camera_keys, args.episodes, args.per_episode, every)
     if not observations:
         raise SystemExit(f"--dataset {args.dataset} gave no observations")
     results = run(policy, observations, decoders, args.repeats, executed, progress=not args.no_progress)
     records = [
-        {**r, "model_path": shown(args.policy)} for r in summarise(results, executed, args.repeats, args.model_variant)
+        {**r, "model_path": display_path(args.policy)}
+        for r in summarise(results, executed, args.repeats, args.model_variant)
     ]
     report = {
         "machine": machine_info(),
         "model": {
-            "path": shown(args.policy),
+            "path": display_path(args.policy),
             "parameters": sum(p.numel() for p in policy.model.parameters()),
             "chunk": f"{m} x {policy.config.action_dim} = {policy.chunk_format.n_action_tokens} action tokens + end",
             "draft": draft_info,
         },
-        "dataset": {"path": shown(args.dataset), "observations": len(observations), "executed_steps": executed},
+        "dataset": {"path": display_path(args.dataset), "observations": len(observations), "executed_steps": executed},
         "runs": records,
     }
     write_report(report, args.out, args.model_variant)

@@ -92,6 +92,15 @@ class PDVLAPolicy(PreTrainedPolicy):
         """Drop the n-gram memory too (``reset`` keeps it across episodes, as a deployed policy would)."""
         self._pool = None
 
+    @property
+    def ngram_pool(self) -> NgramPool | None:
+        """The n-gram memory of ``refine="ngram"`` (None until a chunk is decoded with it)."""
+        return getattr(self, "_pool", None)
+
+    @ngram_pool.setter
+    def ngram_pool(self, pool: NgramPool | None) -> None:
+        self._pool = pool
+
     def _refiner(self) -> NgramPool | None:
         if self.config.refine != "ngram" or self.config.decoding != "jacobi":
             return None

@@ -23,12 +23,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..shipped import checkpoint_path, display_path
+
 __all__ = ["ENVS", "SimEnv", "export_lerobot", "main", "pdvla_config", "train_policy"]
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
-# The best closed-loop policy (DAgger on the stateless labeller); ``checkpoints/so101_pdvla`` is the
-# behaviour-cloned one that ``pdvla bench`` and the distilled and draft checkpoints come from.
-SHIPPED_CHECKPOINT = REPO_ROOT / "checkpoints" / "so101_pdvla_dagger"
+# The best closed-loop policy (DAgger on the stateless labeller); ``so101_pdvla`` is the behaviour-cloned
+# one that ``pdvla bench`` and the distilled and draft checkpoints come from.
+SHIPPED_CHECKPOINT = checkpoint_path("so101_pdvla_dagger")
 
 
 @dataclass(frozen=True)
@@ -251,7 +252,7 @@ def run_eval(
         cfg = policy.config
         chosen = settings or default_settings(cfg.action_dim, cfg.chunk_size * cfg.action_dim + 1, cfg.chunk_size)
         found = evaluate(policy, sim_env(env_name).make, env_name, chosen, seeds)
-        records += [{**r, "policy": str(policy_path), "run_id": run_id} for r in found]
+        records += [{**r, "policy": display_path(policy_path), "run_id": run_id} for r in found]
     previous = Path(out) / "sim_eval.json"
     kept = json.loads(previous.read_text())["runs"] if append and previous.exists() else []
     write_results([*kept, *records], out)
@@ -277,12 +278,55 @@ def eval_command(args: argparse.Namespace) -> None:
     if args.settings:
         try:
             settings = [Setting(**item) for item in json.loads(args.settings)]
-        except (json.JSONDecodeError, TypeError) as err:
+        except (json.JSONDecodeError, TypeError, ValueError) as err:
             raise SystemExit(
                 f"--settings must be a JSON list of settings such as "
                 f'[{{"decoding": "jacobi", "init": "warm_start", "refine": "ngram"}}] ({err})'
             ) from err
     run_eval(args.run, seeds, args.out, settings, append=args.append)
+
+
+DEMO_HEALTHY = (
+    "A healthy result on the default 5 seeds (0-4): success 0.40 at c5 and 1.00 at c1 under every decoding "
+    "(the 50-seed table in docs/benchmarks.md gives 0.60 at c5), the same actions as AR in every Jacobi row, "
+    "and every Jacobi setting faster than AR with the same chunking (about 1.3x for random guesses, 1.4-1.7x "
+    "with the warm start, on one thread of this project's 2-core CPU)."
+)
+
+
+def busy_machine() -> str | None:
+    """A warning when other work shared the CPU during the run (the 1-minute load average is above the
+    cores one thread cannot use), since Hz then says more about the machine than about the decoders."""
+    if not hasattr(os, "getloadavg"):
+        return None
+    load, cores = os.getloadavg()[0], os.cpu_count() or 1
+    if load <= max(1.0, cores - 0.5):
+        return None
+    return (
+        f"the machine was busy (load average {load:.1f} on {cores} cores): other processes competed for the CPU, "
+        "so these Hz and ratios are unreliable (Jacobi's wide passes suffer more than AR's). Rerun on a quiet machine."
+    )
+
+
+def demo_ratios(records: Sequence[dict[str, Any]]) -> list[str]:
+    """One line per Jacobi setting: its Hz against AR with the same chunking, as the ratio of the two totals
+    and as the median of the per-seed ratios (robust to load that changes during the run)."""
+    import numpy as np
+
+    ar = {r["chunk_size"]: r for r in records if r["decoding"] == "autoregressive"}
+    lines = []
+    for r in records:
+        ref = ar.get(r["chunk_size"])
+        if r["decoding"] != "jacobi" or ref is None:
+            continue
+        per_seed = float(np.median(np.divide(r["episode_hz"], ref["episode_hz"])))
+        same = {True: "yes", False: "NO", None: "n/a"}[r["same_actions_as_ar"]]
+        lines.append(
+            f"  {r['setting']:32s} {r['hz'] / ref['hz']:.2f}x AR ({ref['hz']:.1f} -> {r['hz']:.1f} Hz; per-seed median "
+            f"{per_seed:.2f}x), {r['forward_passes_per_chunk']:.1f} vs {ref['forward_passes_per_chunk']:.1f} passes "
+            f"per chunk, same actions as AR: {same}"
+        )
+    return lines
 
 
 def demo_command(args: argparse.Namespace) -> None:
@@ -291,7 +335,10 @@ def demo_command(args: argparse.Namespace) -> None:
 
     policy = Path(args.policy)
     if not (policy / "config.json").exists():
-        raise SystemExit(f"no checkpoint at {policy}; train one: pdvla sim record ... && pdvla sim train ...")
+        raise SystemExit(
+            f"no checkpoint at {policy}: `pdvla checkpoints` lists the shipped ones (reinstall pdvla-generate if "
+            "they are missing), or train one: pdvla sim record ... && pdvla sim train ..."
+        )
     settings = [
         Setting("autoregressive"),
         Setting("jacobi", None, "random"),
@@ -299,7 +346,38 @@ def demo_command(args: argparse.Namespace) -> None:
         Setting("autoregressive", chunk_size=1),  # re-planning every step: the policy's best success rate
         Setting("jacobi", None, "warm_start", 1, "ngram"),
     ]
-    run_eval([("so101", policy)], range(args.first_seed, args.first_seed + args.episodes), args.out, settings)
+    seeds = range(args.first_seed, args.first_seed + args.episodes)
+    print(
+        f"SO-101 pick-and-place, {display_path(policy)}, seeds {seeds.start}-{seeds.stop - 1}: each seed runs under "
+        "every setting in turn (interleaved), so other load on the machine hits AR and Jacobi alike."
+    )
+    records = run_eval([("so101", policy)], seeds, args.out, settings)
+    print("Jacobi against AR (Hz counts actions per second of policy compute):")
+    print("\n".join(demo_ratios(records)))
+    busy = busy_machine()
+    if busy:
+        print(f"\nWARNING: {busy}")
+    out = Path(args.out)
+    files = ", ".join(str(out / name) for name in ("sim_eval.json", "sim_eval.md", "sim_eval_success_hz.png",
+                                                   "sim_eval_speed.png"))  # fmt: skip
+    print(f"\nwrote {files}\n\n{DEMO_HEALTHY}")
+
+
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def dataset_root(text: str) -> Path:
+    """``--dataset``: a recorded LeRobotDataset folder, checked before anything heavy is imported."""
+    root = Path(text)
+    if not (root / "meta" / "info.json").exists():
+        raise argparse.ArgumentTypeError(
+            f"{root} holds no LeRobotDataset (no meta/info.json); record one first: pdvla sim record --out {root}"
+        )
+    return root
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -311,7 +389,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("record", help="scripted demonstrations into a LeRobotDataset")
     p.add_argument("--env", default="so101", choices=sorted(ENVS))
-    p.add_argument("--episodes", type=int, default=400)
+    p.add_argument("--episodes", type=positive_int, default=400)
     p.add_argument("--first-seed", type=int, default=1000, help="evaluation uses seeds from 0: keep them apart")
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--videos", action="store_true", help="encode cameras as AV1 video instead of PNG frames")
@@ -323,7 +401,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p = sub.add_parser("dagger", help=dagger_command.__doc__)
     p.add_argument("--env", default="so101", choices=sorted(ENVS))
     p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT, help="the policy whose states to label")
-    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--episodes", type=positive_int, default=100)
     p.add_argument("--first-seed", type=int, default=3000, help="keep apart from demonstration and evaluation seeds")
     p.add_argument("--beta", type=float, default=0.0, help="probability of executing the expert's label per step")
     p.add_argument("--n-action-steps", type=int, default=1, help="actions executed per policy call")
@@ -331,7 +409,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(run_fn=dagger_command)
     p = sub.add_parser("train", help="train the small VLA (accelerate) and export a LeRobot checkpoint")
-    p.add_argument("--dataset", type=Path, action="append", required=True, help="repeatable: train on several")
+    p.add_argument("--dataset", type=dataset_root, action="append", required=True, help="repeatable: several")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--chunk-size", type=int, default=5)
@@ -350,7 +428,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.set_defaults(run_fn=train_command)
     p = sub.add_parser("distill", help=distill_command.__doc__)
     p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT, help="trained policy (either folder kind)")
-    p.add_argument("--dataset", type=Path, required=True, help="the demonstrations it was trained on")
+    p.add_argument("--dataset", type=dataset_root, required=True, help="the demonstrations it was trained on")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--every", type=int, default=8, help="use every k-th frame of each episode")
     p.add_argument("--steps", type=int, default=1500)
@@ -362,7 +440,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p = sub.add_parser("eval", help="closed-loop AR vs Jacobi: sim_eval.json, .md and plots")
     p.add_argument("--run", type=_run_spec, action="append", required=True, metavar="ENV=CHECKPOINT",
                    help="an env and the pdvla LeRobot checkpoint to evaluate in it (repeatable)")  # fmt: skip
-    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--episodes", type=positive_int, default=50)
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--append", action="store_true", help="add to the runs already in OUT/sim_eval.json")
@@ -373,9 +451,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.set_defaults(run_fn=eval_command)
     p = sub.add_parser("demo", help=demo_command.__doc__)
     p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT)
-    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--episodes", type=positive_int, default=5)
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("demo_out"))
     p.set_defaults(run_fn=demo_command)
     args = parser.parse_args(argv)
+    if args.command in ("eval", "demo"):
+        from ..bench.machine import pin_threads
+
+        pin_threads()
     args.run_fn(args)

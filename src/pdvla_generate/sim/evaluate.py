@@ -52,6 +52,18 @@ class Setting:
     refine: str = "none"
     temporal_ensemble: float | None = None  # ACT's coefficient; executes one ensembled action per call
 
+    def __post_init__(self) -> None:
+        from ..lerobot.configuration_pdvla import DECODINGS, INITS, REFINERS
+
+        for name, value, allowed in (("decoding", self.decoding, DECODINGS), ("init", self.init, INITS),
+                                     ("refine", self.refine, REFINERS)):  # fmt: skip
+            if value not in allowed:
+                raise ValueError(f"setting {name} must be one of {allowed}, got {value!r}")
+        for name in ("horizon", "chunk_size"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ValueError(f"setting {name} must be a positive integer or null, got {value!r}")
+
     @property
     def label(self) -> str:
         chunk = f" c{self.chunk_size}" if self.chunk_size else ""
@@ -166,6 +178,7 @@ def summarize(
         "chunks": len(chunks),
         "fallback_chunks": sum(1 for c in chunks if c.get("fallback_rows")),
         "compute_time_s": compute,
+        "episode_hz": [r.length / sum(chunk_compute_s(c) for c in r.chunks) for r in results],
         "same_actions_as_ar": same,
     }
 
@@ -178,24 +191,28 @@ def evaluate(
     seeds: Sequence[int],
     progress: bool = True,
 ) -> list[dict[str, Any]]:
-    """Run every setting on every seed; Jacobi settings are checked against AR with the same chunking."""
+    """Run every setting on every seed, interleaved (each seed under every setting in turn), so that a
+    change in the machine's load hits AR and Jacobi alike; Jacobi is checked against AR with the same
+    chunking. Each setting keeps its own n-gram pool across its episodes, as a deployed policy would."""
     env = make_env()
-    references: dict[int | None, list[EpisodeResult]] = {}
-    records = []
+    filled = [configure(policy, s) for s in settings]
+    results: list[list[EpisodeResult]] = [[] for _ in settings]
+    pools: dict[int, Any] = {}
+    bar = tqdm(total=len(seeds) * len(settings), desc=env_name, disable=not progress)
     try:
-        for requested in settings:
-            setting = configure(policy, requested)
-            bar = tqdm(seeds, desc=setting.label, disable=not progress)
-            results = []
-            for seed in bar:
-                results.append(rollout(policy, env, int(seed)))
-                bar.set_postfix(success=f"{np.mean([r.success for r in results]):.2f}")
-            if setting.decoding == "autoregressive":
-                references[setting.chunk_size] = results
-            records.append(summarize(env_name, setting, results, references.get(setting.chunk_size)))
+        for seed in seeds:
+            for i, requested in enumerate(settings):
+                bar.set_postfix(seed=seed, setting=filled[i].label)
+                configure(policy, requested)
+                policy.ngram_pool = pools.get(i)
+                results[i].append(rollout(policy, env, int(seed)))
+                pools[i] = policy.ngram_pool
+                bar.update()
     finally:
+        bar.close()
         env.close()
-    return records
+    references = {s.chunk_size: r for s, r in zip(filled, results) if s.decoding == "autoregressive"}
+    return [summarize(env_name, s, r, references.get(s.chunk_size)) for s, r in zip(filled, results)]
 
 
 def policy_name(record: dict[str, Any]) -> str:
