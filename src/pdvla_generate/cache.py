@@ -30,24 +30,42 @@ def _layers(cache: Any) -> list[Any]:
     return list(getattr(cache, "layers", []) or [])
 
 
+def _is_recurrent(layer: Any) -> bool:
+    """A linear-attention / state-space layer recording its past (transformers >= 5.27)."""
+    return getattr(layer, "record_past", False) and hasattr(layer, "recurrent_states_history")
+
+
+def _holds_recurrent_state(layer: Any) -> bool:
+    return hasattr(layer, "conv_states") or hasattr(layer, "recurrent_states")
+
+
 def _is_sliding(layer: Any) -> bool:
     return getattr(layer, "sliding_window", None) is not None or "Sliding" in type(layer).__name__
 
 
-def prepare_for_rollback(cache: Any, max_length: int) -> bool:
+def prepare_for_rollback(cache: Any, max_length: int, window: int = 1) -> bool:
     """Make ``cache`` croppable if the release allows it and say whether roll-back will work.
 
     ``max_length`` is the longest the cache will get (prompt plus every generated token plus a
     full window). Sliding-window layers that cannot record the past lose states they would need
     once they are full, so they only roll back while ``max_length`` stays below the window.
+    ``window`` is the most tokens one pass feeds: recurrent (linear-attention, state-space) layers
+    then keep the state after each of them, so a crop restores the state after the last kept token.
     """
     if cache is None:
         return False
     if is_legacy(cache):
         return True
     if hasattr(cache, "activate_past_recording"):
-        cache.activate_past_recording()
+        try:
+            cache.activate_past_recording(recurrent_states_to_keep=window)
+        except TypeError:  # a release whose recording takes no window keeps no per-token recurrent states
+            cache.activate_past_recording()
+            if any(_holds_recurrent_state(layer) for layer in _layers(cache)):
+                return False
         return bool(getattr(cache, "is_croppable", True))
+    if any(_holds_recurrent_state(layer) for layer in _layers(cache)):
+        return False  # before 5.27 a linear-attention layer's crop keeps the rejected guesses in its state
     if not hasattr(cache, "crop") and "Static" not in type(cache).__name__:
         return False
     for layer in _layers(cache):
@@ -75,6 +93,9 @@ def rollback(cache: Any, current: int, keep: int) -> Any:
     if drop < 0:
         raise CacheRollbackError(f"cannot roll a cache of length {current} forward to {keep}")
     if drop == 0:
+        for layer in _layers(cache):
+            if _is_recurrent(layer):
+                layer.crop(0)  # keeps every token, drops the recorded per-token states and the grown conv window
         return cache
     if is_legacy(cache):
         return tuple(tuple(t[..., :keep, :] for t in layer) for layer in cache)

@@ -8,6 +8,7 @@ model's forward as the block model.
 
 from __future__ import annotations
 
+import inspect
 import time
 import warnings
 from collections.abc import Sequence
@@ -24,6 +25,7 @@ from .fixed_point import Output, accepted_length, emit_first, solve_blocks
 from .guesses import InitialGuess, InitSpec, Refiner, make_initial_guess
 from .sampling import add_sampling_noise
 from .stats import JacobiDecoderOnlyOutput, JacobiStats, remember
+from .support import check_support, supported_horizon
 
 __all__ = [
     "jacobi_generate",
@@ -47,6 +49,33 @@ def check_horizon(horizon: Any, max_new_tokens: int) -> int:
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1 (the Jacobi block size), got {horizon}; use 1 for plain AR steps")
     return horizon
+
+
+def no_cache_message(model: Any, model_kwargs: dict) -> str:
+    """Why there is no cache to decode on: switched off by the caller, a state-space cache this release
+    cannot roll back, or a model that keeps none."""
+    if model_kwargs.get("use_cache") is False:
+        return "decoding='jacobi' needs a KV cache: call generate with use_cache=True (the default)"
+    if _has_state_space_layers(model):
+        return (
+            f"{type(model).__name__} keeps the state of its state-space / linear-attention layers in its own cache, "
+            "which cannot take back rejected guesses on this transformers release; transformers >= 5.27 records "
+            "per-token recurrent states and decoding='jacobi' then rolls them back. Upgrade, or use "
+            "decoding='autoregressive'."
+        )
+    return (
+        f"decoding='jacobi' needs a KV cache it can roll back (a transformers Cache), but {type(model).__name__}'s "
+        "generate passes none (its state, if any, lives elsewhere, e.g. an RNN state it cannot take back). Jacobi "
+        "decoding cannot verify guesses on this model; use decoding='autoregressive'."
+    )
+
+
+def _has_state_space_layers(model: Any) -> bool:
+    """Mamba or gated-delta-net layers, whose cache before transformers 5.27 is a model-specific one that
+    generate builds late and that cannot roll back."""
+    if "cache_params" in inspect.signature(model.forward).parameters:
+        return True
+    return any(word in type(m).__name__.lower() for m in model.modules() for word in ("mamba", "deltanet"))
 
 
 def check_generation_config(generation_config: Any) -> None:
@@ -161,16 +190,18 @@ def jacobi_generate(
     generation_config = generation_config if generation_config is not None else model.generation_config
     check_generation_config(generation_config)
     check_refine(refine)
+    check_support(model)
     logits_processor = logits_processor if logits_processor is not None else LogitsProcessorList()
     logits_processor = add_sampling_noise(logits_processor, generation_config, input_ids.shape[1], seed)
     stopping_criteria = stopping_criteria if stopping_criteria is not None else StoppingCriteriaList()
     key = cache_key(model_kwargs)
     if model_kwargs.get(key) is None:
-        raise ValueError("decoding='jacobi' needs a KV cache: call generate with use_cache=True (the default)")
+        raise ValueError(no_cache_message(model, model_kwargs))
 
     out = Output.for_generate(input_ids, stopping_criteria, generation_config)
     horizon = check_horizon(horizon, out.remaining)
     stats = JacobiStats(horizon=horizon)
+    stats.horizon = supported_horizon(model, horizon, stats)
 
     outputs, model_kwargs = prefill(model, input_ids, generation_config, model_kwargs)
     model_kwargs.pop("logits_to_keep", None)
@@ -219,12 +250,13 @@ def decode_blocks(
 
 def rollback_horizon(cache: Any, max_length: int, horizon: int, stats: JacobiStats) -> int:
     """``horizon``, or 1 (plain AR steps, with a warning) when ``cache`` cannot forget rejected guesses."""
-    if prepare_for_rollback(cache, max_length) or horizon == 1:
+    if prepare_for_rollback(cache, max_length, window=horizon) or horizon == 1:
         return horizon
     warnings.warn(
-        f"this {type(cache).__name__} (e.g. a sliding-window cache longer than its window) cannot roll back "
-        "rejected guesses on this transformers release; decoding='jacobi' falls back to one token per pass "
-        "(plain autoregressive steps, same output). transformers >= 5.27 rolls such caches back.",
+        f"this {type(cache).__name__} cannot roll back rejected guesses on this transformers release (a "
+        "sliding-window layer longer than its window, or a linear-attention / state-space layer that does not "
+        "record its past); decoding='jacobi' falls back to one token per pass (plain autoregressive steps, same "
+        "output). transformers >= 5.27 rolls such caches back.",
         RuntimeWarning,
         stacklevel=3,
     )

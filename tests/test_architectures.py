@@ -1,0 +1,208 @@
+"""Families beyond attention-only decoders: exact Jacobi, or a clear refusal / fallback; never a crash or a
+silent mismatch.
+
+- State-space and hybrid models (Mamba, Mamba2, FalconMamba, Jamba; Qwen3-Next, the linear/full attention
+  hybrid the Qwen3.5 family builds on): exact at horizons > 1 on transformers
+  >= 5.27, whose caches record per-token recurrent states that a crop restores; refused with the reason on
+  older releases, whose state-space caches cannot take a guess back.
+- Encoder-decoder models (T5, BART): exact over the decoder.
+- RWKV (an RNN state outside any cache): refused, saying what is missing (not "use use_cache=True").
+- RecurrentGemma (state inside its modules) and Whisper (generate post-processes into segments): refused.
+Tokens and raw logits are both compared: a wrong state can hide behind unchanged argmaxes.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+import transformers
+from packaging.version import Version
+
+import pdvla_generate as pg
+
+RECORDS_RECURRENT_STATES = hasattr(
+    getattr(transformers.cache_utils, "LinearAttentionLayer", None), "activate_past_recording"
+)
+NEW_TOKENS = 12
+TEXT = dict(vocab_size=96, hidden_size=32, num_hidden_layers=2)
+
+SPECS = {
+    "mamba": ("MambaConfig", "MambaForCausalLM", dict(TEXT, state_size=8)),
+    "mamba2": ("Mamba2Config", "Mamba2ForCausalLM",
+               dict(TEXT, state_size=8, num_heads=4, head_dim=16, n_groups=1, expand=2, chunk_size=8)),
+    "falcon_mamba": ("FalconMambaConfig", "FalconMambaForCausalLM", dict(TEXT, state_size=8)),
+    "jamba": ("JambaConfig", "JambaForCausalLM",
+              dict(TEXT, num_attention_heads=2, num_key_value_heads=1, intermediate_size=64, mamba_d_state=8,
+                   attn_layer_period=2, attn_layer_offset=1, expert_layer_period=2, expert_layer_offset=1,
+                   num_experts=2, use_mamba_kernels=False)),
+    "qwen3_next": ("Qwen3NextConfig", "Qwen3NextForCausalLM",
+                   dict(TEXT, num_hidden_layers=4, num_attention_heads=2, num_key_value_heads=1, head_dim=16,
+                        intermediate_size=64, moe_intermediate_size=32, num_experts=2, num_experts_per_tok=1,
+                        shared_expert_intermediate_size=32, linear_num_value_heads=2, linear_num_key_heads=1,
+                        linear_key_head_dim=8, linear_value_head_dim=8, linear_conv_kernel_dim=4,
+                        full_attention_interval=2)),
+    "t5": ("T5Config", "T5ForConditionalGeneration",
+           dict(vocab_size=96, d_model=32, d_kv=8, d_ff=64, num_layers=2, num_heads=2, decoder_start_token_id=0)),
+    "bart": ("BartConfig", "BartForConditionalGeneration",
+             dict(vocab_size=96, d_model=32, encoder_layers=1, decoder_layers=2, encoder_attention_heads=2,
+                  decoder_attention_heads=2, encoder_ffn_dim=64, decoder_ffn_dim=64)),
+    "rwkv": ("RwkvConfig", "RwkvForCausalLM", dict(TEXT, attention_hidden_size=32, intermediate_size=64)),
+    "recurrent_gemma": ("RecurrentGemmaConfig", "RecurrentGemmaForCausalLM",
+                        dict(TEXT, num_hidden_layers=3, num_attention_heads=2, num_key_value_heads=1,
+                             intermediate_size=64, lru_width=32, attention_window_size=16,
+                             block_types=["recurrent", "recurrent", "attention"])),
+}  # fmt: skip
+STATE_SPACE = ("mamba", "mamba2", "falcon_mamba", "jamba", "qwen3_next")
+ENCODER_DECODER = ("t5", "bart")
+
+
+def build(name: str, sharpness: float = 4.0) -> torch.nn.Module:
+    """A tiny random model of the family, its weight matrices scaled up so a stale state changes the output."""
+    config_class, model_class, kwargs = SPECS[name]
+    if not hasattr(transformers, model_class):
+        pytest.skip(f"transformers {transformers.__version__} has no {model_class}")
+    torch.manual_seed(0)
+    model = getattr(transformers, model_class)(getattr(transformers, config_class)(**kwargs)).eval()
+    with torch.no_grad():
+        for parameter in model.parameters():
+            if parameter.dim() > 1:
+                parameter.mul_(sharpness)
+    return pg.enable(model)
+
+
+def prompts(model, count: int = 3) -> list[torch.LongTensor]:
+    generator = torch.Generator().manual_seed(1)
+    return [torch.randint(3, model.config.vocab_size, (1, 6), generator=generator) for _ in range(count)]
+
+
+def decode(model, ids: torch.LongTensor, **jacobi) -> transformers.utils.ModelOutput:
+    kwargs = dict(input_ids=ids, max_new_tokens=NEW_TOKENS, do_sample=False, min_new_tokens=NEW_TOKENS,
+                  return_dict_in_generate=True, output_logits=True)  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # kernels falling back to their reference code
+        return model.generate(**kwargs, **jacobi)
+
+
+def assert_same(ar, jac) -> None:
+    assert torch.equal(ar.sequences, jac.sequences)
+    for a, j in zip(ar.logits, jac.logits, strict=True):
+        torch.testing.assert_close(j, a, rtol=1e-4, atol=1e-4)
+
+
+@pytest.fixture(scope="module", params=STATE_SPACE + ENCODER_DECODER)
+def exact_family(request):
+    if request.param in STATE_SPACE and not RECORDS_RECURRENT_STATES:
+        pytest.skip("this release cannot roll recurrent states back (see the fallback test)")
+    return request.param, build(request.param)
+
+
+@pytest.mark.parametrize("horizon", [1, 4, NEW_TOKENS])
+def test_exact_tokens_and_logits(exact_family, horizon):
+    _, model = exact_family
+    for ids in prompts(model):
+        assert_same(decode(model, ids), decode(model, ids, decoding="jacobi", horizon=horizon, seed=0))
+
+
+def test_exact_when_passes_commit_several_tokens(exact_family):
+    """A warm start equal to greedy except every third position: passes commit several tokens, and the
+    recurrent state must come back to the last committed one each time."""
+    name, model = exact_family
+    committed_several = False
+    for ids in prompts(model):
+        ar = decode(model, ids)
+        new = ar.sequences[:, -NEW_TOKENS:].clone()
+        new[:, 2::3] = (new[:, 2::3] + 1) % model.config.vocab_size
+        jac = decode(model, ids, decoding="jacobi", horizon=NEW_TOKENS, init=new)
+        assert_same(ar, jac)
+        committed_several |= max(jac.jacobi.accepted_per_iteration) > 1
+    assert committed_several, f"{name}: no pass committed more than one token"
+
+
+@pytest.mark.skipif(RECORDS_RECURRENT_STATES, reason="this release records recurrent states (exact above)")
+@pytest.mark.parametrize("name", STATE_SPACE)
+def test_state_space_without_recorded_states_falls_back_or_is_refused(name):
+    """Before 5.27 a state-space layer cannot take a guess back: one token per pass with a warning (hybrids
+    whose cache holds the layer), or a refusal naming the release (models with their own state cache)."""
+    model = build(name)
+    ids = prompts(model, 1)[0]
+    try:
+        ar = decode(model, ids)
+    except (ValueError, RuntimeError) as err:
+        pytest.skip(f"this release's own greedy generate fails on the tiny {name}: {err}")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            jac = decode(model, ids, decoding="jacobi", horizon=4)
+        except ValueError as err:
+            assert "cannot take back rejected guesses on this transformers release" in str(err)
+            return
+    fallbacks = [w for w in caught if w.category is RuntimeWarning and "one token per pass" in str(w.message)]
+    assert fallbacks and jac.jacobi.fell_back_to_autoregressive
+    assert_same(ar, jac)
+
+
+def test_rwkv_refusal_says_what_is_missing():
+    model = build("rwkv")
+    with pytest.raises(ValueError, match="needs a KV cache it can roll back") as err:
+        decode(model, prompts(model, 1)[0], decoding="jacobi", horizon=4)
+    assert "RwkvForCausalLM" in str(err.value) and "use_cache=True" not in str(err.value)
+
+
+def test_use_cache_false_still_gets_the_use_cache_advice():
+    model = build("mamba")
+    with pytest.raises(ValueError, match="call generate with use_cache=True"):
+        decode(model, prompts(model, 1)[0], decoding="jacobi", horizon=4, use_cache=False)
+
+
+@pytest.mark.parametrize("horizon", [1, 4])
+def test_recurrent_gemma_is_refused(horizon):
+    model = build("recurrent_gemma")
+    with pytest.raises(ValueError, match="RecurrentGemmaForCausalLM.*inside its modules"):
+        decode(model, prompts(model, 1)[0], decoding="jacobi", horizon=horizon)
+
+
+def test_fallback_family_decodes_one_token_per_pass_with_a_warning(monkeypatch):
+    """The fallback path (Idefics v1's entry), exercised on a model of another family marked the same way."""
+    from pdvla_generate import support
+
+    model = build("t5")
+    monkeypatch.setitem(support.FALLBACK, "t5", "a test reason")
+    ids = prompts(model, 1)[0]
+    with pytest.warns(RuntimeWarning, match="T5ForConditionalGeneration: a test reason"):
+        jac = decode(model, ids, decoding="jacobi", horizon=NEW_TOKENS)
+    assert_same(decode(model, ids), jac)
+    assert jac.jacobi.fell_back_to_autoregressive and set(jac.jacobi.accepted_per_iteration) == {1}
+
+
+@pytest.mark.skipif(Version(transformers.__version__) < Version("4.57"), reason="custom_generate route")
+def test_whisper_is_refused_before_decoding():
+    config = transformers.WhisperConfig(vocab_size=96, d_model=32, encoder_layers=1, decoder_layers=1,
+                                        encoder_attention_heads=2, decoder_attention_heads=2, encoder_ffn_dim=64,
+                                        decoder_ffn_dim=64, num_mel_bins=16, max_source_positions=16,
+                                        max_target_positions=32, decoder_start_token_id=1, pad_token_id=0,
+                                        eos_token_id=2, bos_token_id=1)  # fmt: skip
+    model = pg.enable(transformers.WhisperForConditionalGeneration(config).eval())
+    features = torch.randn(1, 16, 32)
+    with pytest.raises(ValueError, match="WhisperForConditionalGeneration.*segments"):
+        model.generate(input_features=features, max_new_tokens=4, decoding="jacobi", horizon=4)
+
+
+def test_idefics_falls_back_to_one_token_per_pass_with_a_warning():
+    vision = dict(
+        embed_dim=32, image_size=16, patch_size=8, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64
+    )
+    perceiver = dict(resampler_n_latents=4, resampler_depth=1, resampler_n_heads=2, resampler_head_dim=8)
+    sizes = dict(vocab_size=96, additional_vocab_size=2, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
+                 num_attention_heads=2, cross_layer_interval=1, use_resampler=False)  # fmt: skip
+    config = transformers.IdeficsConfig(**sizes, vision_config=vision, perceiver_config=perceiver)
+    torch.manual_seed(0)
+    model = pg.enable(transformers.IdeficsForVisionText2Text(config).eval())
+    ids = prompts(model, 1)[0]
+    image = dict(pixel_values=torch.randn(1, 1, 3, 16, 16), image_attention_mask=torch.ones(1, 6, 1, dtype=torch.long))
+    ar = decode(model, ids, **image)
+    with pytest.warns(RuntimeWarning, match="IdeficsForVisionText2Text: its gated cross-attention"):
+        jac = decode(model, ids, **image, decoding="jacobi", horizon=NEW_TOKENS)
+    assert_same(ar, jac)
+    assert jac.jacobi.fell_back_to_autoregressive
