@@ -206,3 +206,71 @@ def test_idefics_falls_back_to_one_token_per_pass_with_a_warning():
         jac = decode(model, ids, **image, decoding="jacobi", horizon=NEW_TOKENS)
     assert_same(ar, jac)
     assert jac.jacobi.fell_back_to_autoregressive
+
+
+def bert(is_decoder: bool) -> torch.nn.Module:
+    config = transformers.BertConfig(vocab_size=96, hidden_size=32, num_hidden_layers=2, num_attention_heads=2,
+                                     intermediate_size=64, is_decoder=is_decoder)  # fmt: skip
+    torch.manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return pg.enable(transformers.BertLMHeadModel(config).eval())
+
+
+def test_bidirectional_model_falls_back_to_one_token_per_pass():
+    """A BERT-style *ForCausalLM built without is_decoder=True attends both ways: a window of guesses would
+    leak backwards, so the causality probe sends it to one token per pass (exact)."""
+    model = bert(is_decoder=False)
+    ids = prompts(model, 1)[0]
+    with pytest.warns(RuntimeWarning, match="attention is not causal"):
+        jac = decode(model, ids, decoding="jacobi", horizon=NEW_TOKENS)
+    assert_same(decode(model, ids), jac)
+    assert jac.jacobi.fell_back_to_autoregressive
+
+
+def test_bidirectional_model_without_the_probe_differs(monkeypatch):
+    """Negative control: with the probe forced to say "causal", Jacobi gives other logits than greedy."""
+    from pdvla_generate import support
+
+    model = bert(is_decoder=False)
+    monkeypatch.setattr(support, "is_causal", lambda m: True)
+    ids = prompts(model, 1)[0]
+    ar, jac = decode(model, ids), decode(model, ids, decoding="jacobi", horizon=NEW_TOKENS)
+    with pytest.raises(AssertionError):
+        assert_same(ar, jac)
+
+
+def test_the_same_model_as_a_decoder_is_decoded_in_parallel():
+    model = bert(is_decoder=True)
+    ids = prompts(model, 1)[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        jac = decode(model, ids, decoding="jacobi", horizon=NEW_TOKENS)
+    assert_same(decode(model, ids), jac)
+    assert not jac.jacobi.fell_back_to_autoregressive
+
+
+def xlm() -> torch.nn.Module:
+    config = transformers.XLMConfig(vocab_size=96, emb_dim=32, n_layers=2, n_heads=2, causal=True)
+    torch.manual_seed(0)
+    return pg.enable(transformers.XLMWithLMHeadModel(config).eval())
+
+
+def test_xlm_falls_back_to_one_token_per_pass():
+    """XLM (causal) computes a multi-token window on a warm cache differently from one-token steps: without
+    its FALLBACK entry Jacobi returns other tokens (the negative control below)."""
+    model = xlm()
+    ids = prompts(model, 1)[0]
+    with pytest.warns(RuntimeWarning, match="XLMWithLMHeadModel: its cached forward"):
+        jac = decode(model, ids, decoding="jacobi", horizon=4)
+    assert_same(decode(model, ids), jac)
+
+
+def test_xlm_without_its_fallback_differs(monkeypatch):
+    from pdvla_generate import support
+
+    monkeypatch.delitem(support.FALLBACK, "xlm")
+    model = xlm()
+    ids = prompts(model, 1)[0]
+    with pytest.raises(AssertionError):
+        assert_same(decode(model, ids), decode(model, ids, decoding="jacobi", horizon=4))

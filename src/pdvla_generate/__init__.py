@@ -8,6 +8,7 @@ from .guesses import NgramPool, StepExtrapolation, make_initial_guess
 from .jacobi import accepted_length, jacobi_generate
 from .sampling import GumbelNoise, sampling_processors
 from .stats import JacobiDecoderOnlyOutput, JacobiStats
+from .support import UnsupportedModelError
 
 __version__ = "0.1.0"
 
@@ -22,6 +23,7 @@ __all__ = [
     "JacobiStats",
     "NgramPool",
     "StepExtrapolation",
+    "UnsupportedModelError",
     "__version__",
     "accepted_length",
     "custom_generate_path",

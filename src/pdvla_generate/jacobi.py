@@ -8,10 +8,11 @@ model's forward as the block model.
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -25,7 +26,7 @@ from .fixed_point import Output, accepted_length, emit_first, solve_blocks
 from .guesses import InitialGuess, InitSpec, Refiner, make_initial_guess
 from .sampling import add_sampling_noise
 from .stats import JacobiDecoderOnlyOutput, JacobiStats, remember
-from .support import check_support, supported_horizon
+from .support import UnsupportedModelError, check_support, supported_horizon
 
 __all__ = [
     "jacobi_generate",
@@ -154,12 +155,30 @@ class _ForwardBlocks:
         return self.kwargs[self.key]
 
     def run(self, sequence: torch.LongTensor, r: int, past: int) -> torch.Tensor:
-        step = self.model(**window_inputs(self.model, sequence, r, past, self.kwargs), return_dict=True)
+        with self._window(r):
+            step = self.model(**window_inputs(self.model, sequence, r, past, self.kwargs), return_dict=True)
         return step.logits[:, -r:]
 
     def keep(self, past: int, fed: int, kept: int) -> None:
-        self.kwargs[self.key] = rollback(self.cache, past + fed, past + kept)
+        with self._window(fed):
+            self.kwargs[self.key] = rollback(self.cache, past + fed, past + kept)
         self.kwargs = extend_kwargs(self.kwargs, kept)
+
+    @contextlib.contextmanager
+    def _window(self, tokens: int) -> Iterator[None]:
+        """A failure of the model's own code on a multi-token window becomes one clear error."""
+        try:
+            yield
+        except (RuntimeError, IndexError) as err:
+            if tokens == 1:
+                raise
+            model = self.model
+            raise UnsupportedModelError(
+                f"decoding='jacobi' failed in a {tokens}-token pass of {type(model).__name__} "
+                f"({getattr(model.config, 'model_type', '?')}): {type(err).__name__}: {err}. Its forward or its "
+                "cache does not take a window of tokens on a warm cache the way Jacobi needs; use "
+                "decoding='autoregressive' (horizon=1 also works, without a speed-up)."
+            ) from err
 
 
 def jacobi_generate(

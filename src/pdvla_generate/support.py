@@ -12,12 +12,24 @@ from __future__ import annotations
 import warnings
 from typing import Any
 
-__all__ = ["FALLBACK", "REFUSED", "check_support", "supported_horizon"]
+import torch
+from transformers import PretrainedConfig
+
+__all__ = ["FALLBACK", "REFUSED", "UnsupportedModelError", "check_support", "is_causal", "supported_horizon"]
+
+
+class UnsupportedModelError(ValueError):
+    """A model whose forward or cache cannot verify a window of guesses the way Jacobi decoding needs."""
+
 
 REFUSED = {
     "recurrent_gemma": (
         "keeps its recurrent and convolution state inside its modules, not in the cache, so rejected guesses "
         "would stay in that state (a multi-token window on a warm cache computes other logits)"
+    ),
+    "molmo3": (
+        "wraps generate's output in its own class, which rejects the Jacobi statistics (and the stock fields "
+        "that a custom decoding loop returns)"
     ),
     "whisper": (
         "post-processes generate's output into segments and timestamps, which a Jacobi result does not carry; "
@@ -26,6 +38,10 @@ REFUSED = {
 }
 
 FALLBACK = {
+    "xlm": (
+        "its cached forward treats a multi-token window on a warm cache differently from one-token steps "
+        "(greedy tokens differ from horizon 2 on, measured on transformers 4.57-5.27)"
+    ),
     "idefics": (
         "its gated cross-attention to the image is not recomputed consistently for a multi-token window on a warm "
         "cache (logits drift about 2% of their scale), so only one-token passes reproduce greedy decoding"
@@ -37,6 +53,47 @@ def _model_type(model: Any) -> str | None:
     return getattr(getattr(model, "config", None), "model_type", None)
 
 
+NOT_CAUSAL = (
+    "its attention is not causal: changing a later token changed the logits of earlier ones (an encoder used "
+    "as a decoder, e.g. a BERT-style *ForCausalLM without is_decoder=True in its config), so a window of guesses "
+    "would leak into the positions before them"
+)
+_CAUSAL = "_pdvla_is_causal"
+
+
+@torch.no_grad()
+def is_causal(model: Any) -> bool:
+    """Whether a token's logits ignore every later token, probed once per model and remembered on it.
+
+    Two uncached forwards of a 4-token text that differ in the last token only: a causal model gives the
+    first three positions bit-identical logits (masked keys add exact zeros). Composite models (a vision or
+    other sub-config) are not probed: some attend bidirectionally over the prompt on purpose (PaliGemma's
+    prefix) while their generated tokens stay causal, which a text-only forward cannot tell apart; the
+    exactness tests cover them. A model the probe cannot run counts as causal too (nothing learnt).
+    """
+    known = vars(model).get(_CAUSAL) if hasattr(model, "__dict__") else None
+    if known is not None:
+        return known
+    config = getattr(model, "config", None)
+    if any(isinstance(value, PretrainedConfig) for value in vars(config or object()).values()):
+        return True
+    try:
+        device = next(model.parameters()).device
+        ids = torch.tensor([[1, 2, 3, 4], [1, 2, 3, 5]], device=device)
+        if getattr(model.config, "is_encoder_decoder", False):
+            logits = model(input_ids=ids[:, :3], decoder_input_ids=ids, use_cache=False).logits
+        else:
+            logits = model(input_ids=ids, use_cache=False).logits
+    except Exception:  # noqa: BLE001 - a model that needs more than text to run; see the docstring
+        causal = True
+    else:
+        early = logits[:, :-1].float()
+        causal = bool((early[0] - early[1]).abs().max() <= 1e-4 * float(early.abs().max()) + 1e-6)
+    if hasattr(model, "__dict__"):
+        vars(model)[_CAUSAL] = causal
+    return causal
+
+
 def check_support(model: Any) -> str | None:
     """Raise for a refused family; return why to decode one token per pass (None: full Jacobi)."""
     kind = _model_type(model)
@@ -45,7 +102,9 @@ def check_support(model: Any) -> str | None:
             f"decoding='jacobi' does not support {type(model).__name__} ({kind}): it {REFUSED[kind]}. "
             "Use decoding='autoregressive'."
         )
-    return FALLBACK.get(kind)
+    if kind in FALLBACK:
+        return FALLBACK[kind]
+    return None if is_causal(model) else NOT_CAUSAL
 
 
 def supported_horizon(model: Any, horizon: int, stats: Any) -> int:
