@@ -6,7 +6,9 @@ import warnings
 
 import pytest
 import torch
+import transformers
 from helpers import ar_and_jacobi, inputs, model, same
+from packaging.version import Version
 from transformers import GenerationMixin, LlamaForCausalLM
 
 import pdvla_generate as pg
@@ -137,19 +139,37 @@ def test_every_init_gives_the_greedy_output(init):
     assert same(ar, jac)
 
 
+def _first_window_guesses(m, kwargs: dict, **options) -> tuple[torch.Tensor, torch.Tensor]:
+    """The guesses Jacobi feeds in its first pass (the window after the prefill, last committed token dropped)
+    and the output; read off the model's own forward inputs with a pre-hook."""
+    fed: list[torch.Tensor] = []
+    hook = m.register_forward_pre_hook(lambda module, args, kw: fed.append(kw["input_ids"].clone()), with_kwargs=True)
+    try:
+        out = m.generate(**kwargs, max_new_tokens=30, do_sample=False, decoding="jacobi", horizon=30, **options)
+    finally:
+        hook.remove()
+    return fed[1][:, 1:], out  # fed[0] is the prefill; a block of 29 feeds 28 guesses after the committed token
+
+
 def test_random_init_is_reproducible_and_uses_init_token_ids():
     m = model("llama")
     kwargs = inputs(m, seed=10)
-    runs = [
-        ar_and_jacobi(m, kwargs, max_new_tokens=30, horizon=30, init="random", init_token_ids=range(200, 256), seed=s)[
-            1
-        ]
-        for s in (1, 1, 2)
-    ]
-    assert runs[0].jacobi.accepted_per_iteration == runs[1].jacobi.accepted_per_iteration
-    guess = pg.make_initial_guess("random", vocab_size=512, pad_token_id=0, init_token_ids=range(200, 256), seed=3)
-    drawn = guess(torch.zeros(2, 4, dtype=torch.long), 4, 50)
-    assert drawn.shape == (2, 50) and drawn.min() >= 200 and drawn.max() < 256
+    ids = range(200, 256)
+    runs = [_first_window_guesses(m, kwargs, init="random", init_token_ids=ids, seed=s) for s in (1, 1, 2)]
+    (first, out), (again, out_again), (other, out_other) = runs
+    assert first.shape == (1, 28) and first.min() >= 200 and first.max() < 256
+    assert torch.equal(first, again), "the same seed must draw the same guesses"
+    assert not torch.equal(first, other), "another seed must draw other guesses"
+    greedy = m.generate(**kwargs, max_new_tokens=30, do_sample=False)
+    assert torch.equal(out, greedy) and torch.equal(out_again, greedy) and torch.equal(out_other, greedy)
+    generator = torch.Generator().manual_seed(1)
+    drawn = [_first_window_guesses(m, kwargs, init="random", init_token_ids=ids, generator=generator)[0] for _ in "ab"]
+    assert torch.equal(drawn[0], first) and not torch.equal(drawn[1], first)  # a generator is not reset per call
+    guess = pg.make_initial_guess("random", vocab_size=512, pad_token_id=0, init_token_ids=ids, seed=3)
+    block = guess(torch.zeros(2, 4, dtype=torch.long), 4, 50)
+    assert (
+        block.shape == (2, 50) and block.min() >= 200 and block.max() < 256 and len(set(block.flatten().tolist())) > 1
+    )
 
 
 def test_static_cache():
@@ -168,8 +188,11 @@ def test_sliding_window_cache_longer_than_the_window():
         warnings.simplefilter("always")
         ar, jac = ar_and_jacobi(m, kwargs, max_new_tokens=40, horizon=16)
     assert same(ar, jac)
-    if jac.jacobi.fell_back_to_autoregressive:
-        assert any("cannot roll back" in str(w.message) for w in caught)
+    warned = any(issubclass(w.category, RuntimeWarning) and "cannot roll back" in str(w.message) for w in caught)
+    falls_back = Version(transformers.__version__) < Version("5.27")  # 5.27 caches record the past and roll back
+    assert jac.jacobi.fell_back_to_autoregressive is falls_back and warned is falls_back
+    if falls_back:  # on 5.27, passes of several tokens: test_multitoken.py::test_sliding_window_longer_than_the_window
+        assert set(jac.jacobi.accepted_per_iteration) == {1}
 
 
 @pytest.mark.parametrize(

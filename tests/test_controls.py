@@ -6,17 +6,29 @@ import pytest
 import torch
 from helpers import ar_and_jacobi, inputs, model, same
 
+import pdvla_generate as pg
 import pdvla_generate.jacobi as jacobi_module
 from pdvla_generate import compat
 from pdvla_generate.cache import rollback
 
 
+def _differs(m, seed: int, horizon: int) -> bool:
+    """Jacobi's output is not greedy's, or decoding broke (a stale cache can make 4.x masks the wrong size)."""
+    try:
+        return not same(*ar_and_jacobi(m, inputs(m, seed=seed), max_new_tokens=37, horizon=horizon))
+    except (RuntimeError, pg.UnsupportedModelError):
+        return True
+
+
 def _mismatches(arch: str, seeds=range(6), horizon: int = 37) -> int:
     m = model(arch)
-    return sum(not same(*ar_and_jacobi(m, inputs(m, seed=s), max_new_tokens=37, horizon=horizon)) for s in seeds)
+    return sum(_differs(m, s, horizon) for s in seeds)
 
 
-@pytest.mark.parametrize("arch", ["llama", "gpt2", "llava"])
+VLMS = ("llava", "paligemma", "idefics3", "smolvlm")
+
+
+@pytest.mark.parametrize("arch", ["llama", "gpt2", *VLMS])
 def test_negative_control_wrong_positions(arch, monkeypatch):
     """Shift the window's positions by one: the comparison must catch it on most prompts."""
     original = compat.window_inputs
@@ -33,15 +45,16 @@ def test_negative_control_wrong_positions(arch, monkeypatch):
     assert _mismatches(arch) >= 5
 
 
-@pytest.mark.parametrize("arch", ["llama", "qwen2"])
+@pytest.mark.parametrize("arch", ["llama", "qwen2", *VLMS[1:]])
 def test_negative_control_stale_cache(arch, monkeypatch):
     """Keep the rejected guesses in the cache (the bug CEED-VLA's roll-back had with in-place caches)."""
     monkeypatch.setattr(jacobi_module, "rollback", lambda cache, current, keep: cache)
     assert _mismatches(arch, horizon=16) >= 5
 
 
-def test_negative_control_without_the_bug_passes():
-    assert _mismatches("llama") == 0
+@pytest.mark.parametrize("arch", ["llama", *VLMS[1:]])
+def test_negative_control_without_the_bug_passes(arch):
+    assert _mismatches(arch) == 0
 
 
 @pytest.mark.parametrize("arch", ["llama", "mistral"])

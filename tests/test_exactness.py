@@ -5,12 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 import transformers
-from helpers import ar_and_jacobi, inputs, model, same
-from hypothesis import HealthCheck, given, settings
+from helpers import NearAnswer, answer_of, ar_and_jacobi, expected_commits, first_index, inputs, model, same
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import pdvla_generate as pg
-from pdvla_generate.tiny import ARCHITECTURES, constant_logits_model
+from pdvla_generate.tiny import ARCHITECTURES, EOS_TOKEN_ID, constant_logits_model
 
 TEXT = ("llama", "gpt2", "qwen2", "gemma", "mistral")
 MULTIMODAL = tuple(a for a in ARCHITECTURES if a not in TEXT)
@@ -110,3 +110,28 @@ def test_property_equal_to_greedy(seed, prompt_len, max_new, horizon, init):
     kwargs = inputs(m, seed=seed, prompt_len=prompt_len)
     ar, jac = ar_and_jacobi(m, kwargs, max_new_tokens=max_new, horizon=horizon, init=init, seed=seed)
     assert same(ar, jac)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 10_000),
+    batch=st.integers(1, 3),
+    max_new=st.integers(2, 30),
+    horizon=st.integers(1, 32),
+    wrong=st.lists(st.lists(st.integers(1, 29), max_size=4), min_size=3, max_size=3),
+)
+def test_property_several_tokens_per_pass(seed, batch, max_new, horizon, wrong):
+    """Guesses right but for a few cells per row: each pass commits through the next wrong cell, exactly."""
+    m = model("llama")
+    kwargs = inputs(m, seed=seed, batch_size=batch, padding=batch > 1)
+    prompt = kwargs["input_ids"].shape[1]
+    common = {"max_new_tokens": max_new, "do_sample": False, "return_dict_in_generate": True}
+    ar = m.generate(**kwargs, **common)
+    cells = [[c for c in row if c < max_new] for row in wrong[:batch]]
+    ends = first_index(ar.sequences[:, prompt:], EOS_TOKEN_ID)
+    expected = expected_commits(cells, max_new, horizon, ends)
+    assume(max(expected) > 1)  # a case that commits one token per pass belongs to the tests above
+    oracle = NearAnswer(answer_of(ar, prompt, max_new), prompt, cells, m.config.vocab_size)
+    jac = m.generate(**kwargs, **common, decoding="jacobi", horizon=horizon, init=oracle.init, refine=oracle.refine)
+    assert same(ar, jac)
+    assert jac.jacobi.accepted_per_iteration == expected

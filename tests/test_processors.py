@@ -41,12 +41,15 @@ def test_logits_processors(case, horizon):
     if case == "min_new_tokens":
         prompt = kwargs["input_ids"].shape[1]
         options["eos_token_id"] = int(_free_run(m, kwargs)[0, prompt + 4])  # would stop at 5 without the minimum
-    ar, jac = ar_and_jacobi(m, kwargs, max_new_tokens=30, horizon=horizon, output_scores=True, **options)
+    ar, jac = ar_and_jacobi(
+        m, kwargs, max_new_tokens=30, horizon=horizon, output_scores=True, output_logits=True, **options
+    )
     assert same(ar, jac), case
     free = _free_run(m, kwargs, n=ar.sequences.shape[1] - kwargs["input_ids"].shape[1])
     if case != "forced_eos_token_id":
         assert not torch.equal(free, ar.sequences), f"{case} did not change the output: the test would prove nothing"
-    for a, j in zip(ar.scores, jac.scores):
+    assert len(ar.scores) == len(jac.scores) == len(ar.logits) == len(jac.logits)
+    for a, j in zip(ar.scores + ar.logits, jac.scores + jac.logits):
         torch.testing.assert_close(a, j, rtol=1e-4, atol=1e-4)
 
 
@@ -98,6 +101,6 @@ def test_scores_and_logits_equal_greedy():
     kwargs = inputs(m, seed=16, batch_size=2, padding=True)
     ar, jac = ar_and_jacobi(m, kwargs, max_new_tokens=25, horizon=25, output_scores=True, output_logits=True)
     assert same(ar, jac)
-    assert len(ar.scores) == len(jac.scores) == len(jac.logits) == 25
-    for a, j in zip(ar.logits, jac.logits):
+    assert len(ar.scores) == len(jac.scores) == len(ar.logits) == len(jac.logits) == 25
+    for a, j in zip(ar.scores + ar.logits, jac.scores + jac.logits):
         torch.testing.assert_close(a, j, rtol=1e-4, atol=1e-4)

@@ -203,7 +203,9 @@ def test_random_weights_ar_equals_jacobi(random_policy: VLAPolicy, horizon: int)
         np.testing.assert_array_equal(ar_stats["token_ids"], jac_stats["token_ids"])
         assert ar.shape == (M, D) and np.isfinite(ar).all()
         assert ar_stats["forward_passes"] == M * D and jac_stats["forward_passes"] == sum(jac_stats["iterations"])
-        assert jac_stats["forward_passes"] <= M * D and jac_stats["tokens_per_s"] > 0
+        assert jac_stats["forward_passes"] <= M * D
+        timed = jac_stats["prefill_time_s"] + jac_stats["decode_time_s"] + jac_stats["detokenize_time_s"]
+        assert jac_stats["tokens_per_s"] == pytest.approx(jac_stats["new_tokens"] / timed)
         batch = random_policy.processor([images], [text], [state])  # the raw, unconstrained tokens agree too
         raw_ar, _ = random_policy.generate_tokens(batch, decoding="autoregressive")
         raw_jac, _ = random_policy.generate_tokens(batch, decoding="jacobi", horizon=horizon, seed=5)

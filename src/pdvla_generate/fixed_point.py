@@ -95,6 +95,11 @@ class Output:
         )
 
     @property
+    def keeps_outputs(self) -> bool:
+        """Whether scores or logits are returned (they depend on what a finished row is fed, tokens do not)."""
+        return self.scores is not None or self.logits is not None
+
+    @property
     def remaining(self) -> int:
         return self.max_length - self.ids.shape[1]
 
@@ -179,8 +184,11 @@ def solve_blocks(
             emitted = 0
             while emitted < commit and not done:
                 counted[:, solved + emitted] = out.unfinished
+                running = out.unfinished.clone()
                 done = out.emit(new[:, emitted], scores[:, emitted], raw[:, emitted])
                 emitted += 1
+                if out.keeps_outputs and bool((running & ~out.unfinished).any()):
+                    break  # a row just ended: AR feeds it padding from here, so its next scores need another pass
             stats.accepted_per_iteration.append(emitted)
             model.keep(past, r, emitted)
             past += emitted
@@ -188,6 +196,7 @@ def solve_blocks(
             solved += emitted
             if refine is not None and solved < n and not done:
                 block = refine(out.ids, out.prompt_length, block, changed[:, emitted:]).to(block.device)
+            block = out.mask_finished(block)
         stats.iterations.append(passes)
         stats.forward_passes += passes
         stats.fixed_tokens += count_fixed(last_change, counted)

@@ -123,6 +123,30 @@ def test_eos_inside_a_block_stops_like_greedy():
     assert torch.equal(greedy, jacobi_ids(m, inputs, 12, horizon=12, eos_token_id=stop))
 
 
+@pytest.mark.parametrize("horizon", [5, 24])
+def test_several_tokens_per_pass_with_processors_eos_and_scores(horizon):
+    """Guesses near the answer (``helpers.NearAnswer``): passes of several tokens, each with AR's scores and logits."""
+    from helpers import NearAnswer, expected_commits
+
+    m, inputs = vla(), prompt(8)
+    free = greedy_ids(m, inputs, 24)[0, -24:]
+    options = {"bad_words_ids": [[int(free[5]), int(free[6])]]}  # bans token 6 after token 5: inside a pass
+    options["eos_token_id"] = int(greedy_ids(m, inputs, 24, **options)[0, -24:][15])
+    options.update(return_dict_in_generate=True, output_scores=True, output_logits=True)
+    ar = greedy_ids(m, inputs, 24, **options)
+    prompt_length = with_empty_token(inputs).shape[1]
+    tokens = ar.sequences[0, prompt_length:]
+    assert int(tokens[6]) != int(free[6]) and int(tokens[-1]) == options["eos_token_id"] and len(tokens) < 24
+    wrong = [(3, 9, 10)]
+    oracle = NearAnswer(tokens[None], prompt_length, wrong, m.language_model.config.vocab_size)
+    jac = jacobi_ids(m, inputs, 24, horizon=horizon, init=oracle.init, refine=oracle.refine, **options)
+    assert torch.equal(jac.sequences, ar.sequences)
+    expected = expected_commits(wrong, 24, horizon, [len(tokens) - 1])
+    assert max(expected) > 1 and jac.jacobi.accepted_per_iteration == expected
+    for a, j in zip(ar.scores + ar.logits, jac.scores + jac.logits, strict=True):
+        torch.testing.assert_close(j, a, rtol=1e-4, atol=1e-4)
+
+
 def test_cache_left_behind_equals_greedy_cache():
     """No stale entry survives the roll-backs: the final cache is the one AR leaves."""
     m, inputs = vla(), prompt(1)

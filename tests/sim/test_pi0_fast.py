@@ -80,6 +80,39 @@ def test_batch_wide_stop_is_reproduced(policy, reference):
     assert stats.new_tokens == int(first_end.max()) + 1 < STEPS
 
 
+def _staggered_ends(policy, reference):
+    """A seed whose three rows first emit "|" at three different steps, and those steps per row."""
+    end = policy._paligemma_tokenizer.convert_tokens_to_ids(END_OF_ACTION)
+    for seed in SEEDS:
+        hits = reference[seed] == end
+        if bool(hits.any(dim=1).all()):
+            ends = hits.int().argmax(dim=1).tolist()
+            if len(set(ends)) == len(ends) == 3:
+                return seed, ends
+    raise AssertionError("no seed ends its rows at three different steps: change SEEDS or end_bias")
+
+
+def test_rows_end_at_different_steps_inside_one_pass(policy, reference):
+    """Warm start with the answer: one pass commits the chunk, and every row's "|" falls inside it."""
+    seed, ends = _staggered_ends(policy, reference)
+    assert torch.equal(jacobi_tokens(policy, seed, init=reference[seed]), reference[seed])
+    assert last_stats(policy.model).accepted_per_iteration == [max(ends)]  # gen 1..last "|" in one pass
+
+
+def test_rows_that_ended_keep_holding_their_guesses_to_account(policy, reference):
+    """pi0_fast stops batch-wide: a row past its "|" still decodes real tokens, so a wrong guess there
+    must limit the pass (stopping rows one by one would commit that row's unconverged tokens)."""
+    seed, ends = _staggered_ends(policy, reference)
+    early, middle, last = sorted(ends)
+    row = ends.index(early)
+    guesses = reference[seed].clone()
+    guesses[row, middle] = guesses[row, middle] + 1  # after the row's "|", before the batch stops
+    assert torch.equal(jacobi_tokens(policy, seed, init=guesses), reference[seed])
+    commits = last_stats(policy.model).accepted_per_iteration
+    assert commits[0] == middle, "the first pass ends at the wrong guess, with two rows' '|' inside it"
+    assert sum(commits) == last
+
+
 class NonCausalWindow(Pi0FastBlocks):
     """A broken verifier: window tokens see the guesses after them."""
 

@@ -99,7 +99,10 @@ def test_trained_checkpoint_loads_and_decodes_the_same_chunk_both_ways(so101_che
     for label, got in chunks.items():
         assert all(torch.equal(a, b) for a, b in zip(reference, got, strict=True)), label
     assert reference[0].shape == (1, 5, 4)
-    assert policy.decode_log[-1]["forward_passes"] < 20 * 2  # Jacobi reports its own pass count
+    last = policy.decode_log[-1]  # Jacobi h4 from pad guesses reports its own passes: 1..20 after the prefill
+    assert 1 <= last["forward_passes"] <= 20 and last["forward_passes"] == sum(last["iterations"])
+    blocks = -(-(last["new_tokens"] - 1) // 4)  # the prefill commits the first token, blocks of 4 the rest
+    assert len(last["iterations"]) == blocks and all(1 <= i <= 4 for i in last["iterations"])
 
     vla = VLAPolicy.from_pretrained(so101_checkpoint.parent / "final")  # the trainer's own folder, one call
     sample = samples_from_lerobot(dataset, 5, episodes=[0])[20]
@@ -180,7 +183,9 @@ def test_closed_loop_jacobi_gives_ar_actions_on_every_seed(so101_checkpoint):
     assert [r["same_actions_as_ar"] for r in records] == [None, True, True, True]
     ar = records[0]
     assert ar["forward_passes_per_chunk"] == 20 and ar["avg_episode_length"] == 12
-    assert all(r["hz"] > 0 and r["tokens_per_s"] > 0 for r in records)
+    for r in records:  # Hz and tokens/s are the delivered actions and tokens over the policy's compute
+        assert r["hz"] == pytest.approx(r["episodes"] * r["avg_episode_length"] / r["compute_time_s"])
+        assert r["tokens_per_s"] == pytest.approx(r["chunks"] * 21 / r["compute_time_s"])
 
 
 def test_same_actions_check_can_fail():
