@@ -176,7 +176,7 @@ MUTANTS: tuple[Mutant, ...] = (
         "finished-row-scores-from-guesses",
         "with scores kept, a pass goes on past a row's EOS (its later scores come from guesses, not padding)",
         "fixed_point.py",
-        "if out.keeps_outputs and bool((running & ~out.unfinished).any()):",
+        "if running is not None and bool((running & ~out.unfinished).any()):",
         "if False:",
     ),
     Mutant(

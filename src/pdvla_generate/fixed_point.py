@@ -184,10 +184,10 @@ def solve_blocks(
             emitted = 0
             while emitted < commit and not done:
                 counted[:, solved + emitted] = out.unfinished
-                running = out.unfinished.clone()
+                running = out.unfinished.clone() if out.keeps_outputs else None
                 done = out.emit(new[:, emitted], scores[:, emitted], raw[:, emitted])
                 emitted += 1
-                if out.keeps_outputs and bool((running & ~out.unfinished).any()):
+                if running is not None and bool((running & ~out.unfinished).any()):
                     break  # a row just ended: AR feeds it padding from here, so its next scores need another pass
             stats.accepted_per_iteration.append(emitted)
             model.keep(past, r, emitted)

@@ -9,7 +9,6 @@ model's forward as the block model.
 from __future__ import annotations
 
 import contextlib
-import inspect
 import time
 import warnings
 from collections.abc import Iterator, Sequence
@@ -26,7 +25,7 @@ from .fixed_point import Output, accepted_length, emit_first, solve_blocks
 from .guesses import InitialGuess, InitSpec, Refiner, make_initial_guess
 from .sampling import add_sampling_noise
 from .stats import JacobiDecoderOnlyOutput, JacobiStats, remember
-from .support import UnsupportedModelError, check_support, supported_horizon
+from .support import UnsupportedModelError, check_support, no_cache_message, supported_horizon
 
 __all__ = [
     "jacobi_generate",
@@ -50,33 +49,6 @@ def check_horizon(horizon: Any, max_new_tokens: int) -> int:
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1 (the Jacobi block size), got {horizon}; use 1 for plain AR steps")
     return horizon
-
-
-def no_cache_message(model: Any, model_kwargs: dict) -> str:
-    """Why there is no cache to decode on: switched off by the caller, a state-space cache this release
-    cannot roll back, or a model that keeps none."""
-    if model_kwargs.get("use_cache") is False:
-        return "decoding='jacobi' needs a KV cache: call generate with use_cache=True (the default)"
-    if _has_state_space_layers(model):
-        return (
-            f"{type(model).__name__} keeps the state of its state-space / linear-attention layers in its own cache, "
-            "which cannot take back rejected guesses on this transformers release; transformers >= 5.27 records "
-            "per-token recurrent states and decoding='jacobi' then rolls them back. Upgrade, or use "
-            "decoding='autoregressive'."
-        )
-    return (
-        f"decoding='jacobi' needs a KV cache it can roll back (a transformers Cache), but {type(model).__name__}'s "
-        "generate passes none (its state, if any, lives elsewhere, e.g. an RNN state it cannot take back). Jacobi "
-        "decoding cannot verify guesses on this model; use decoding='autoregressive'."
-    )
-
-
-def _has_state_space_layers(model: Any) -> bool:
-    """Mamba or gated-delta-net layers, whose cache before transformers 5.27 is a model-specific one that
-    generate builds late and that cannot roll back."""
-    if "cache_params" in inspect.signature(model.forward).parameters:
-        return True
-    return any(word in type(m).__name__.lower() for m in model.modules() for word in ("mamba", "deltanet"))
 
 
 def check_generation_config(generation_config: Any) -> None:

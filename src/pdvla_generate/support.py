@@ -9,13 +9,22 @@ way the Jacobi result does not fit; each entry says why.
 
 from __future__ import annotations
 
+import inspect
 import warnings
 from typing import Any
 
 import torch
 from transformers import PretrainedConfig
 
-__all__ = ["FALLBACK", "REFUSED", "UnsupportedModelError", "check_support", "is_causal", "supported_horizon"]
+__all__ = [
+    "FALLBACK",
+    "REFUSED",
+    "UnsupportedModelError",
+    "check_support",
+    "is_causal",
+    "no_cache_message",
+    "supported_horizon",
+]
 
 
 class UnsupportedModelError(ValueError):
@@ -120,3 +129,30 @@ def supported_horizon(model: Any, horizon: int, stats: Any) -> int:
     )
     stats.fell_back_to_autoregressive = True
     return 1
+
+
+def no_cache_message(model: Any, model_kwargs: dict) -> str:
+    """Why there is no cache to decode on: switched off by the caller, a state-space cache this release
+    cannot roll back, or a model that keeps none."""
+    if model_kwargs.get("use_cache") is False:
+        return "decoding='jacobi' needs a KV cache: call generate with use_cache=True (the default)"
+    if _has_state_space_layers(model):
+        return (
+            f"{type(model).__name__} keeps the state of its state-space / linear-attention layers in its own cache, "
+            "which cannot take back rejected guesses on this transformers release; transformers >= 5.27 records "
+            "per-token recurrent states and decoding='jacobi' then rolls them back. Upgrade, or use "
+            "decoding='autoregressive'."
+        )
+    return (
+        f"decoding='jacobi' needs a KV cache it can roll back (a transformers Cache), but {type(model).__name__}'s "
+        "generate passes none (its state, if any, lives elsewhere, e.g. an RNN state it cannot take back). Jacobi "
+        "decoding cannot verify guesses on this model; use decoding='autoregressive'."
+    )
+
+
+def _has_state_space_layers(model: Any) -> bool:
+    """Mamba or gated-delta-net layers, whose cache before transformers 5.27 is a model-specific one that
+    generate builds late and that cannot roll back."""
+    if "cache_params" in inspect.signature(model.forward).parameters:
+        return True
+    return any(word in type(m).__name__.lower() for m in model.modules() for word in ("mamba", "deltanet"))
