@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import time
-import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
@@ -25,7 +24,7 @@ from .fixed_point import Output, accepted_length, emit_first, solve_blocks
 from .guesses import InitialGuess, InitSpec, Refiner, make_initial_guess
 from .sampling import add_sampling_noise
 from .stats import JacobiDecoderOnlyOutput, JacobiStats, remember
-from .support import UnsupportedModelError, check_support, no_cache_message, supported_horizon
+from .support import UnsupportedModelError, check_support, fall_back, no_cache_message, supported_horizon
 
 __all__ = [
     "jacobi_generate",
@@ -181,7 +180,7 @@ def jacobi_generate(
     generation_config = generation_config if generation_config is not None else model.generation_config
     check_generation_config(generation_config)
     check_refine(refine)
-    check_support(model)
+    family_reason = check_support(model)  # raises for a refused family
     logits_processor = logits_processor if logits_processor is not None else LogitsProcessorList()
     logits_processor = add_sampling_noise(logits_processor, generation_config, input_ids.shape[1], seed)
     stopping_criteria = stopping_criteria if stopping_criteria is not None else StoppingCriteriaList()
@@ -192,7 +191,7 @@ def jacobi_generate(
     out = Output.for_generate(input_ids, stopping_criteria, generation_config)
     horizon = check_horizon(horizon, out.remaining)
     stats = JacobiStats(horizon=horizon)
-    stats.horizon = supported_horizon(model, horizon, stats)
+    stats.horizon = supported_horizon(model, horizon, stats, family_reason)
 
     outputs, model_kwargs = prefill(model, input_ids, generation_config, model_kwargs)
     model_kwargs.pop("logits_to_keep", None)
@@ -243,16 +242,12 @@ def rollback_horizon(cache: Any, max_length: int, horizon: int, stats: JacobiSta
     """``horizon``, or 1 (plain AR steps, with a warning) when ``cache`` cannot forget rejected guesses."""
     if prepare_for_rollback(cache, max_length, window=horizon) or horizon == 1:
         return horizon
-    warnings.warn(
+    return fall_back(
         f"this {type(cache).__name__} cannot roll back rejected guesses on this transformers release (a "
         "sliding-window layer longer than its window, or a linear-attention / state-space layer that does not "
-        "record its past); decoding='jacobi' falls back to one token per pass (plain autoregressive steps, same "
-        "output). transformers >= 5.27 rolls such caches back.",
-        RuntimeWarning,
-        stacklevel=3,
+        "record its past; transformers >= 5.27 rolls such caches back)",
+        stats,
     )
-    stats.fell_back_to_autoregressive = True
-    return 1
 
 
 def finish(

@@ -21,6 +21,7 @@ __all__ = [
     "REFUSED",
     "UnsupportedModelError",
     "check_support",
+    "fall_back",
     "is_causal",
     "no_cache_message",
     "supported_horizon",
@@ -116,19 +117,23 @@ def check_support(model: Any) -> str | None:
     return None if is_causal(model) else NOT_CAUSAL
 
 
-def supported_horizon(model: Any, horizon: int, stats: Any) -> int:
-    """``horizon``, or 1 with a RuntimeWarning that names the model and the reason (same output, no speed-up)."""
-    reason = check_support(model)
-    if reason is None or horizon == 1:
-        return horizon
+def fall_back(reason: str, stats: Any) -> int:
+    """One token per pass (plain AR steps: same output, no speed-up), with a RuntimeWarning giving ``reason``."""
     warnings.warn(
-        f"{type(model).__name__}: {reason}; decoding='jacobi' falls back to one token per pass (plain "
-        "autoregressive steps, same output, no speed-up).",
+        f"{reason}; decoding='jacobi' falls back to one token per pass (plain autoregressive steps, same output, "
+        "no speed-up).",
         RuntimeWarning,
-        stacklevel=3,
+        stacklevel=4,
     )
     stats.fell_back_to_autoregressive = True
     return 1
+
+
+def supported_horizon(model: Any, horizon: int, stats: Any, reason: str | None) -> int:
+    """``horizon``, or 1 when ``reason`` (from :func:`check_support`) says the family needs one-token passes."""
+    if reason is None or horizon == 1:
+        return horizon
+    return fall_back(f"{type(model).__name__}: {reason}", stats)
 
 
 def no_cache_message(model: Any, model_kwargs: dict) -> str:
