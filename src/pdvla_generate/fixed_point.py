@@ -22,7 +22,7 @@ from typing import Any, Protocol
 
 import torch
 from transformers.generation.logits_process import LogitsProcessorList
-from transformers.generation.stopping_criteria import StoppingCriteriaList
+from transformers.generation.stopping_criteria import EosTokenCriteria, MaxLengthCriteria, StoppingCriteriaList
 
 from .guesses import InitialGuess, Refiner
 from .stats import JacobiStats, count_fixed
@@ -58,7 +58,11 @@ def accepted_length(guesses: torch.LongTensor, outputs: torch.LongTensor) -> tor
 
 
 class Output:
-    """The growing output: appends tokens one at a time and applies the stopping criteria like AR does."""
+    """The growing output: commits tokens as AR would, token by token, and applies the stopping criteria.
+
+    The ids live in one preallocated buffer (``ids`` is a view of its filled part) so that a pass
+    writes its window and its committed tokens in place instead of concatenating the sequence.
+    """
 
     def __init__(
         self,
@@ -69,15 +73,20 @@ class Output:
         keep_scores: bool = False,
         keep_logits: bool = False,
     ) -> None:
-        self.ids = input_ids
-        self.prompt_length = input_ids.shape[1]
-        self.stopping_criteria = stopping_criteria
+        self.prompt_length = self.length = input_ids.shape[1]
         self.max_length = int(max_length)
+        self._buffer = input_ids.new_zeros(input_ids.shape[0], max(self.max_length, self.length) + 1)
+        self._buffer[:, : self.length] = input_ids
+        self.stopping_criteria = stopping_criteria
         self.pad = pad
-        self.has_eos = any(hasattr(c, "eos_token_id") for c in stopping_criteria)
+        eos = [c.eos_token_id for c in stopping_criteria if hasattr(c, "eos_token_id")]
+        self.has_eos = bool(eos)
         self.scores: tuple | None = () if keep_scores else None
         self.logits: tuple | None = () if keep_logits else None
         self.unfinished = torch.ones(input_ids.shape[0], dtype=torch.bool, device=input_ids.device)
+        plain = all(isinstance(c, (MaxLengthCriteria, EosTokenCriteria)) for c in stopping_criteria)
+        self._eos = torch.cat([torch.as_tensor(e).view(-1) for e in eos]).to(input_ids.device) if eos else None
+        self.vectorised = plain and not self.keeps_outputs and (self._eos is None or pad is not None)
 
     @classmethod
     def for_generate(
@@ -95,17 +104,31 @@ class Output:
         )
 
     @property
+    def ids(self) -> torch.LongTensor:
+        return self._buffer[:, : self.length]
+
+    @property
     def keeps_outputs(self) -> bool:
         """Whether scores or logits are returned (they depend on what a finished row is fed, tokens do not)."""
         return self.scores is not None or self.logits is not None
 
     @property
     def remaining(self) -> int:
-        return self.max_length - self.ids.shape[1]
+        return self.max_length - self.length
 
     @property
     def new_tokens(self) -> int:
-        return self.ids.shape[1] - self.prompt_length
+        return self.length - self.prompt_length
+
+    def window(self, guesses: torch.LongTensor) -> torch.LongTensor:
+        """The committed ids followed by ``guesses`` (written into the buffer past the committed end)."""
+        end = self.length + guesses.shape[1]
+        if end > self._buffer.shape[1]:
+            grown = self._buffer.new_zeros(self._buffer.shape[0], end + self.max_length)
+            grown[:, : self.length] = self.ids
+            self._buffer = grown
+        self._buffer[:, self.length : end] = guesses
+        return self._buffer[:, :end]
 
     def mask_finished(self, tokens: torch.LongTensor) -> torch.LongTensor:
         """Finished rows emit padding, as in transformers' greedy loop."""
@@ -116,7 +139,8 @@ class Output:
 
     def emit(self, tokens: torch.LongTensor, scores: torch.Tensor, logits: torch.Tensor) -> bool:
         """Append one token per row; True when every row has stopped."""
-        self.ids = torch.cat([self.ids, self.mask_finished(tokens)[:, None]], dim=-1)
+        self.window(self.mask_finished(tokens)[:, None])
+        self.length += 1
         if self.scores is not None:
             self.scores += (scores,)
         if self.logits is not None:
@@ -124,12 +148,71 @@ class Output:
         self.unfinished &= ~self.stopping_criteria(self.ids, self.scores).to(self.unfinished.device)
         return not bool(self.unfinished.any())
 
+    def commit(
+        self, new: torch.LongTensor, accept: torch.LongTensor, scores: torch.Tensor, raw: torch.Tensor
+    ) -> tuple[int, torch.Tensor, bool]:
+        """Append the agreed prefix of one pass's tokens ``new`` ``[B, r]`` as AR would, one token at a time.
+
+        ``accept``: tokens each row agrees on (``r`` for finished rows). Returns the number appended, which
+        rows were still running when each was appended (``[B, appended]``) and whether every row stopped.
+        With only length and EOS criteria this is one vectorised step and one device-to-host copy.
+        """
+        if self.vectorised:
+            return self._commit_at_once(new, accept)
+        commit = int(accept.min())
+        running_at: list[torch.Tensor] = []
+        done = False
+        while len(running_at) < commit and not done:
+            running = self.unfinished.clone()
+            running_at.append(running)
+            j = len(running_at) - 1
+            done = self.emit(new[:, j], scores[:, j], raw[:, j])
+            if self.keeps_outputs and bool((running & ~self.unfinished).any()):
+                break  # a row just ended: AR feeds it padding from here, so its next scores need another pass
+        return len(running_at), torch.stack(running_at, dim=1), done
+
+    def _commit_at_once(self, new: torch.LongTensor, accept: torch.LongTensor) -> tuple[int, torch.Tensor, bool]:
+        batch, r = new.shape
+        running = self.unfinished
+        if self._eos is not None:
+            hit = torch.isin(new, self._eos) & running[:, None]
+            first_eos = torch.where(hit.any(-1), hit.int().argmax(-1), r)
+        else:
+            first_eos = torch.full_like(accept, r)
+        host = torch.cat([accept, first_eos, running.long()]).tolist()  # the pass's one device-to-host copy
+        accepts, ends, alive = host[:batch], host[batch : 2 * batch], host[2 * batch :]
+        commit = min(accepts)
+        ending = [end for end, on in zip(ends, alive) if on]
+        emitted = max(ending) + 1 if all(end < commit for end in ending) else commit  # AR stops once all rows have
+        emitted = min(emitted, self.remaining)
+        step = torch.arange(emitted, device=new.device)
+        tokens = new[:, :emitted]
+        if self._eos is not None:
+            tokens = torch.where(step[None, :] > first_eos[:, None], self.pad.to(new.device), tokens)
+        self.window(tokens)
+        self.length += emitted
+        running_at = running[:, None] & (step[None, :] <= first_eos[:, None])
+        self.unfinished = running & (first_eos >= emitted)
+        done = self.remaining <= 0 or all(not on or end < emitted for end, on in zip(ends, alive))
+        if self.remaining <= 0:
+            self.unfinished = torch.zeros_like(running)
+        return emitted, running_at, done
+
 
 def process_window(
     logits_processor: LogitsProcessorList, window_ids: torch.LongTensor, logits: torch.Tensor, base: int
 ) -> torch.Tensor:
-    """Apply the processors at each window position with the prefix AR would have at that step."""
+    """Apply the processors at each window position with the prefix AR would have at that step.
+
+    A processor with a ``process_window(window_ids, scores, base)`` method (scores ``[B, r, V]``,
+    position i seeing the prefix ``window_ids[:, : base + i]``; it must not write in place) does the
+    whole window at once; any other is called once per position.
+    """
     if len(logits_processor) == 0:
+        return logits
+    if all(hasattr(p, "process_window") for p in logits_processor):
+        for processor in logits_processor:
+            logits = processor.process_window(window_ids, logits, base)
         return logits
     return torch.stack(
         [logits_processor(window_ids[:, : base + i], logits[:, i].clone()) for i in range(logits.shape[1])], dim=1
@@ -171,24 +254,17 @@ def solve_blocks(
         solved = passes = 0
         while solved < n and not done:
             r = n - solved
-            base = out.ids.shape[1]
-            window_ids = torch.cat([out.ids, block[:, : r - 1]], dim=-1)
+            base = out.length
+            window_ids = out.window(block[:, : r - 1])
             raw = model.run(window_ids, r, past)[:, -r:].to(dtype=torch.float32)
             passes += 1
             scores = process_window(logits_processor, window_ids, raw, base)
             new = out.mask_finished(scores.argmax(-1))
             accept = torch.where(out.unfinished, accepted_length(block[:, : r - 1], new[:, : r - 1]), r)
-            commit = int(accept.min())
             changed = new != block
             last_change[:, solved:] = torch.where(changed, passes, last_change[:, solved:])
-            emitted = 0
-            while emitted < commit and not done:
-                counted[:, solved + emitted] = out.unfinished
-                running = out.unfinished.clone() if out.keeps_outputs else None
-                done = out.emit(new[:, emitted], scores[:, emitted], raw[:, emitted])
-                emitted += 1
-                if running is not None and bool((running & ~out.unfinished).any()):
-                    break  # a row just ended: AR feeds it padding from here, so its next scores need another pass
+            emitted, running_at, done = out.commit(new, accept, scores, raw)
+            counted[:, solved : solved + emitted] = running_at
             stats.accepted_per_iteration.append(emitted)
             model.keep(past, r, emitted)
             past += emitted

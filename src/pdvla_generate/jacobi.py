@@ -23,6 +23,7 @@ from .compat import cache_key, extend_kwargs, output_cache, prefill, window_inpu
 from .fixed_point import Output, accepted_length, emit_first, solve_blocks
 from .guesses import InitialGuess, InitSpec, Refiner, make_initial_guess
 from .sampling import add_sampling_noise
+from .static import CompileSpec, StaticBlocks, check_static, compile_options, compiled_forward, static_cache
 from .stats import JacobiDecoderOnlyOutput, JacobiStats, remember
 from .support import UnsupportedModelError, check_support, fall_back, no_cache_message, supported_horizon
 
@@ -90,6 +91,7 @@ class JacobiOptions:
     seed: int | None = None
     generator: torch.Generator | None = None
     refine: Refiner | None = None
+    compile: CompileSpec = False
 
     def __post_init__(self) -> None:
         check_refine(self.refine)
@@ -164,6 +166,7 @@ def jacobi_generate(
     seed: int | None = None,
     generator: torch.Generator | None = None,
     refine: Refiner | None = None,
+    compile: CompileSpec = False,
     **model_kwargs: Any,
 ) -> JacobiDecoderOnlyOutput | torch.LongTensor:
     """Greedy decoding by Jacobi iteration; pass as ``model.generate(..., custom_generate=jacobi_generate)``.
@@ -174,7 +177,9 @@ def jacobi_generate(
     random guesses reproducible; they never change the output, only the number of passes. refine:
     a ``guesses.Refiner`` (e.g. ``NgramPool``, ``StepExtrapolation``) that rewrites the open guesses
     between passes. With ``do_sample=True`` the output is the sample AR decoding draws with the same
-    per-position noise (seeded by ``seed``; see ``sampling``).
+    per-position noise (seeded by ``seed``; see ``sampling``). compile: True runs every pass with
+    one shape on a static cache through ``torch.compile(model.forward)`` (``mode="reduce-overhead"``,
+    i.e. CUDA graphs, on CUDA); a dict is passed to ``torch.compile``. See ``static``.
     """
     start = time.perf_counter()
     generation_config = generation_config if generation_config is not None else model.generation_config
@@ -193,6 +198,10 @@ def jacobi_generate(
     stats = JacobiStats(horizon=horizon)
     stats.horizon = supported_horizon(model, horizon, stats, family_reason)
 
+    compiled = compile_options(compile, input_ids.device)
+    if compiled is not None:
+        check_static(model, model_kwargs)
+        model_kwargs[key] = static_cache(model, input_ids.shape[0], out.max_length + stats.horizon)
     outputs, model_kwargs = prefill(model, input_ids, generation_config, model_kwargs)
     model_kwargs.pop("logits_to_keep", None)
     cache = output_cache(outputs)
@@ -203,8 +212,13 @@ def jacobi_generate(
     del outputs
     stats.prefill_time_s = time.perf_counter() - start
 
-    options = JacobiOptions(horizon, init, init_token_ids, seed, generator, refine)
-    blocks = _ForwardBlocks(model, key, model_kwargs)
+    options = JacobiOptions(horizon, init, init_token_ids, seed, generator, refine, compile)
+    if compiled is None:
+        blocks: _ForwardBlocks | StaticBlocks = _ForwardBlocks(model, key, model_kwargs)
+    else:
+        forward = compiled_forward(model, compiled)
+        mask = model_kwargs.get("attention_mask")
+        blocks = StaticBlocks(model, forward, key, model_kwargs[key], stats.horizon, input_ids, mask)
     decode_blocks(out, blocks, options, stats, vocab_size, generation_config, logits_processor, past, blocks.cache)
     return finish(model, out, blocks.cache, key, stats, start, generation_config)
 

@@ -19,6 +19,8 @@ SUBCOMMANDS = {
     "scaling": "the cost of one pass per block size, and a 7B projection",
     "model": "any local causal LM folder, or a tiny built-in one, on synthetic prompts",
     "pi0_fast": "LeRobot's pi0_fast, AR against Jacobi (needs .venv-sim)",
+    "overhead": "the host cost of one pass: Jacobi at horizon 1 against AR, eager and compiled",
+    "gpu": "the one-shot accelerator benchmark (benchmarks/gpu.sh): four decoders per dtype, 7B pass cost",
 }
 
 
@@ -42,6 +44,10 @@ def main(argv: Sequence[str] | None = None) -> object:
         from .generic import main as run
     elif command == "pi0_fast":
         from .pi0_fast import main as run
+    elif command == "overhead":
+        from .overhead import main as run
+    elif command == "gpu":
+        from .gpu import main as run
     else:
         from .vla import main as run
     return run(argv)

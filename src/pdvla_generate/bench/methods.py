@@ -13,6 +13,8 @@ from typing import Any, Protocol
 
 import torch
 
+from ..static import compiled_ar_kwargs
+
 __all__ = ["Context", "Decoder", "Greedy", "Jacobi", "PromptLookup", "Assisted", "JACOBI_INITS"]
 
 JACOBI_INITS = ("random", "pad", "repeat", "warm_start", "warm_start_extrapolate")
@@ -25,6 +27,7 @@ class Context:
     action_token_ids: torch.LongTensor
     warm_starts: dict[str, torch.LongTensor] = field(default_factory=dict)  # init name -> guesses [1, m*D+1]
     seed: int = 0
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
 
 
 class Decoder(Protocol):
@@ -42,18 +45,23 @@ class Decoder(Protocol):
 
 @dataclass(frozen=True)
 class Greedy:
-    """transformers' own greedy loop: one token per forward pass (the reference)."""
+    """transformers' own greedy loop: one token per forward pass (the reference).
 
+    ``compiled``: transformers' own fast recipe, a static cache and a compiled forward
+    (``static.compiled_ar_kwargs``), the strongest AR it offers.
+    """
+
+    compiled: bool = False
     method: str = field(default="autoregressive", init=False)
     horizon: int | None = field(default=None, init=False)
     init: str = field(default="-", init=False)
 
     @property
     def label(self) -> str:
-        return "AR"
+        return "AR compiled" if self.compiled else "AR"
 
     def kwargs(self, context: Context) -> dict[str, Any]:
-        return {}
+        return compiled_ar_kwargs(context.device) if self.compiled else {}
 
     def draft_model(self) -> Any:
         return None
@@ -73,6 +81,7 @@ class Jacobi:
     init: str = "random"
     refine: Any = field(default=None, compare=False, repr=False)
     refine_name: str = "-"
+    compiled: bool = False
     method: str = field(default="jacobi", init=False)
 
     def __post_init__(self) -> None:
@@ -84,7 +93,8 @@ class Jacobi:
     @property
     def label(self) -> str:
         refine = "" if self.refine is None else f" + {self.refine_name}"
-        return f"Jacobi n={self.horizon} {self.init}{refine}"
+        compiled = " compiled" if self.compiled else ""
+        return f"Jacobi n={self.horizon} {self.init}{refine}{compiled}"
 
     def kwargs(self, context: Context) -> dict[str, Any]:
         init: Any = self.init
@@ -96,6 +106,7 @@ class Jacobi:
             "init": init,
             "init_token_ids": context.action_token_ids,
             "seed": context.seed,
+            "compile": self.compiled,
         }
         return options if self.refine is None else {**options, "refine": self.refine}
 

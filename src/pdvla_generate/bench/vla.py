@@ -12,7 +12,9 @@ steps a policy executes between calls (``--executed``, default the whole chunk).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
+import dataclasses
 import json
 import statistics
 from collections import Counter
@@ -66,6 +68,7 @@ class Trial:
 class Results:
     decoders: list[Decoder]
     trials: dict[str, list[Trial]] = field(default_factory=dict)
+    first_call_s: dict[str, float] = field(default_factory=dict)  # warm-up: compilation included
 
 
 # --------------------------------------------------------------------------------------------------
@@ -165,13 +168,14 @@ def run_trial(policy: VLAPolicy, inputs: dict[str, torch.Tensor], decoder: Decod
     if hasattr(kwargs.get("refine"), "observe"):  # every trial starts from the same memory
         kwargs["refine"] = copy.deepcopy(kwargs["refine"])
     draft = decoder.draft_model()
+    compiled = getattr(decoder, "compiled", False)  # a forward hook would break a compiled graph: count from outputs
 
     def chunk() -> tuple[Any, np.ndarray]:
         out = policy.model.generate(**inputs, **kwargs)
         new = out.sequences[:, prompt_length:].cpu().numpy()
         return out, policy.decode_tokens(new)[1]
 
-    with torch.no_grad(), _ForwardClock(policy.model) as target:
+    with torch.no_grad(), contextlib.nullcontext() if compiled else _ForwardClock(policy.model) as target:
         if draft is not None:
             with _ForwardClock(draft) as drafted:
                 (out, valid), seconds = timed(chunk, policy.device)
@@ -181,7 +185,10 @@ def run_trial(policy: VLAPolicy, inputs: dict[str, torch.Tensor], decoder: Decod
             draft_passes = 0
     tokens = out.sequences[0, prompt_length:].tolist()
     stats = getattr(out, "jacobi", None)
-    passes = target.calls - 1
+    if stats is not None:
+        passes = stats.forward_passes
+    else:
+        passes = len(tokens) - 1 if compiled else target.calls - 1
     return Trial(
         tokens=tokens,
         seconds=seconds,
@@ -204,7 +211,8 @@ def run(
     progress: bool = True,
 ) -> Results:
     """Every decoder on every observation, ``repeats`` times, interleaved; AR runs first on each."""
-    decoders = [Greedy(), *[d for d in decoders if d.method != "autoregressive"]]
+    ar = [Greedy(), *[d for d in decoders if d.method == "autoregressive" and d.label != "AR"]]
+    decoders = [*ar, *[d for d in decoders if d.method != "autoregressive"]]
     executed = policy.config.chunk_size if executed is None else executed
     results = Results(decoders, {d.label: [] for d in decoders})
     action_ids = torch.as_tensor(policy.action_tokenizer.action_token_ids)
@@ -216,10 +224,11 @@ def run(
             inputs = {k: batch[k].to(device) for k in ("input_ids", "attention_mask")}
             inputs["pixel_values"] = batch["pixel_values"].to(device=device, dtype=dtype)
             warm = warm_starts(policy, previous[1], executed) if previous and previous[0] == obs.episode else {}
-            context = Context(action_ids, warm, seed=index)
+            context = Context(action_ids, warm, seed=index, device=device)
             if index < warmup:
                 for decoder in decoders:
-                    run_trial(policy, inputs, decoder, context)
+                    seconds = run_trial(policy, inputs, decoder, context).seconds
+                    results.first_call_s.setdefault(decoder.label, seconds)
             for _ in range(repeats):
                 for decoder in decoders:
                     results.trials[decoder.label].append(run_trial(policy, inputs, decoder, context))
@@ -259,6 +268,8 @@ def summarise(results: Results, executed: int, repeats: int, variant: str = "bas
     """One contract record per decoder (see the benchmarks issue): speed spread, passes, Hz, exactness."""
     ar = results.trials["AR"]
     ar_ms = 1000.0 * statistics.median(t.seconds for t in ar)
+    fast_ar = results.trials.get("AR compiled")
+    fast_ar_ms = 1000.0 * statistics.median(t.seconds for t in fast_ar) if fast_ar else None
     records = []
     for decoder in results.decoders:
         trials = results.trials[decoder.label]
@@ -285,6 +296,9 @@ def summarise(results: Results, executed: int, repeats: int, variant: str = "bas
                 "ms_per_chunk": ms,
                 "hz": executed * 1000.0 / ms,
                 "speedup_vs_ar": ar_ms / ms,
+                "compiled": bool(getattr(decoder, "compiled", False)),
+                "speedup_vs_compiled_ar": fast_ar_ms / ms if fast_ar_ms else None,
+                "first_call_s": results.first_call_s.get(decoder.label),
                 "exact": all(same),
                 "exact_fraction": sum(same) / len(same),
                 "malformed_fraction": sum(not t.valid for t in trials) / len(trials),
@@ -307,9 +321,12 @@ def _exact(record: dict[str, Any]) -> str:
 
 
 def markdown_table(records: Sequence[dict[str, Any]]) -> str:
+    compiled = any(r.get("compiled") for r in ours(records))
+    extra = (" vs AR compiled | first call s |", "---|---|") if compiled else ("", "")
     head = (
         "| decoder | passes/chunk | draft passes | iterations/block | fixed tokens | ms/chunk | "
-        "tokens/s min / mean / max | Hz | vs AR | exact |\n|---|---|---|---|---|---|---|---|---|---|\n"
+        f"tokens/s min / mean / max | Hz | vs AR |{extra[0]} exact |\n"
+        f"|---|---|---|---|---|---|---|---|---|{extra[1]}---|\n"
     )
 
     def opt(value: float | None, fmt: str = ".2f") -> str:
@@ -319,10 +336,15 @@ def markdown_table(records: Sequence[dict[str, Any]]) -> str:
         f"| {r['label']} | {r['forward_passes_per_chunk']:.2f} | {opt(r['draft_forward_passes_per_chunk'], '.1f')} | "
         f"{r['iterations']:.2f} | {opt(r['fixed_tokens'])} | {r['ms_per_chunk']:.2f} | "
         f"{r['tokens_per_s']['min']:.0f} / {r['tokens_per_s']['mean']:.0f} / {r['tokens_per_s']['max']:.0f} | "
-        f"{r['hz']:.1f} | {r['speedup_vs_ar']:.2f}x | {_exact(r)} |\n"
+        f"{r['hz']:.1f} | {r['speedup_vs_ar']:.2f}x |{_compiled_cells(r) if compiled else ''} {_exact(r)} |\n"
         for r in ours(records)
     )
     return head + body
+
+
+def _compiled_cells(record: dict[str, Any]) -> str:
+    ratio, first = record.get("speedup_vs_compiled_ar"), record.get("first_call_s")
+    return f" {'-' if ratio is None else f'{ratio:.2f}x'} | {'-' if first is None else f'{first:.1f}'} |"
 
 
 def horizon_table(records: Sequence[dict[str, Any]], init: str = "random") -> str:
@@ -412,6 +434,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--per-episode", type=int, default=6, help="query frames per episode")
     p.add_argument("--executed", type=int, default=None, help="steps executed between calls (default: the chunk)")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument(
+        "--compiled",
+        action="store_true",
+        help="also run transformers' compiled static-cache AR and every Jacobi decoder with compile=True",
+    )
     p.add_argument("--model-variant", default="base", help='"base", or "distilled" for a consistency-distilled policy')
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/decoding_speed.json"))
     p.add_argument("--no-progress", action="store_true")
@@ -428,6 +455,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     inits = [init for init in args.inits.split(",") if init]
     decoders: list[Decoder] = [Jacobi(h, init) for h in _int_list(args.horizons, policy) for init in inits]
     decoders += variants(args.variants, policy, policy.chunk_format.n_action_tokens + 1)
+    if args.compiled:
+        twins = (dataclasses.replace(d, compiled=True, refine=copy.deepcopy(d.refine)) for d in decoders)
+        decoders += [Greedy(compiled=True), *twins]
     if args.prompt_lookup:
         decoders.append(PromptLookup(args.prompt_lookup))
     draft_info = None

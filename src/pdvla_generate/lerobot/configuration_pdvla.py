@@ -36,6 +36,8 @@ class PDVLAConfig(PreTrainedConfig):
     previous chunk's last motion linearly).
     refine: "ngram" keeps a pool of the chunks the policy decoded (kept across episodes) and guesses the
     open tokens between Jacobi passes from it (``guesses.NgramPool``); "none" keeps Jacobi's own.
+    compile: decode on a static cache with a compiled forward: Jacobi's fixed-shape passes
+    (``pdvla_generate.static``), or transformers' compiled static-cache recipe for "autoregressive".
     temporal_ensemble_coeff: when set, the policy decodes a chunk every step and executes the
     exponentially weighted mean of every chunk's prediction for that step (LeRobot's ACT ensembler).
     on_malformed: what a chunk that breaks the action grammar does; the fallback rows are logged.
@@ -52,6 +54,7 @@ class PDVLAConfig(PreTrainedConfig):
     horizon: int | None = None
     init: str = "random"
     refine: str = "none"
+    compile: bool = False  # fixed-shape passes on a static cache, one compiled forward (AR: transformers' recipe)
     temporal_ensemble_coeff: float | None = None  # ACT's temporal ensembling (needs n_action_steps=1)
     state_noise: float = 0.0
     on_malformed: str = "constrained"  # re-decode a malformed chunk under the action grammar ("raise": error)

@@ -154,6 +154,7 @@ class PDVLAPolicy(PreTrainedPolicy):
             seed=self.config.seed,
             on_malformed=self.config.on_malformed,
             refine=pool,
+            compile=self.config.compile,
         )
         if pool is not None:
             for row in stats["token_ids"]:

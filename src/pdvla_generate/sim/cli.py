@@ -310,13 +310,14 @@ def busy_machine() -> str | None:
 
 def demo_ratios(records: Sequence[dict[str, Any]]) -> list[str]:
     """One line per Jacobi setting: its Hz against AR with the same chunking, as the ratio of the two totals
-    and as the median of the per-seed ratios (robust to load that changes during the run)."""
+    and as the median of the per-seed ratios (robust to load that changes during the run); a compiled
+    setting is compared with compiled AR."""
     import numpy as np
 
-    ar = {r["chunk_size"]: r for r in records if r["decoding"] == "autoregressive"}
+    ar = {(r["chunk_size"], r.get("compiled", False)): r for r in records if r["decoding"] == "autoregressive"}
     lines = []
     for r in records:
-        ref = ar.get(r["chunk_size"])
+        ref = ar.get((r["chunk_size"], r.get("compiled", False)))  # compiled Jacobi against compiled AR
         if r["decoding"] != "jacobi" or ref is None:
             continue
         per_seed = float(np.median(np.divide(r["episode_hz"], ref["episode_hz"])))

@@ -51,6 +51,7 @@ class Setting:
     chunk_size: int | None = None
     refine: str = "none"
     temporal_ensemble: float | None = None  # ACT's coefficient; executes one ensembled action per call
+    compiled: bool = False  # static cache + compiled forward (Jacobi's fixed-shape path; AR: transformers')
 
     def __post_init__(self) -> None:
         from ..lerobot.configuration_pdvla import DECODINGS, INITS, REFINERS
@@ -68,6 +69,7 @@ class Setting:
     def label(self) -> str:
         chunk = f" c{self.chunk_size}" if self.chunk_size else ""
         chunk += "" if self.temporal_ensemble is None else f" te{self.temporal_ensemble:g}"
+        chunk += " compiled" if self.compiled else ""
         if self.decoding == "autoregressive":
             return f"AR{chunk}"
         refine = "" if self.refine == "none" else f"+{self.refine}"
@@ -104,12 +106,15 @@ def configure(policy: Any, setting: Setting) -> Setting:
     cfg.n_action_steps = 1 if setting.temporal_ensemble is not None else setting.chunk_size or cfg.chunk_size
     cfg.refine = setting.refine
     cfg.temporal_ensemble_coeff = setting.temporal_ensemble
+    cfg.compile = setting.compiled
     policy.reset()
     policy.forget()
     horizon = (setting.horizon or n_tokens) if jacobi else None
     init = setting.init if jacobi else "random"
     refine = setting.refine if jacobi else "none"
-    return Setting(setting.decoding, horizon, init, cfg.n_action_steps, refine, setting.temporal_ensemble)
+    return Setting(
+        setting.decoding, horizon, init, cfg.n_action_steps, refine, setting.temporal_ensemble, setting.compiled
+    )
 
 
 def policy_batch(obs: dict[str, Any], task: str) -> dict[str, Any]:
@@ -150,7 +155,7 @@ def summarize(
     delivered = sum(r.length for r in results)
     per_chunk = [c["new_tokens"] / chunk_compute_s(c) for c in chunks]
     same = None
-    if setting.decoding == "jacobi" and reference is not None:
+    if (setting.decoding == "jacobi" or setting.compiled) and reference is not None:
         same = all(
             a.actions.shape == b.actions.shape and np.array_equal(a.actions, b.actions)
             for a, b in zip(results, reference, strict=True)
@@ -163,6 +168,7 @@ def summarize(
         "init": setting.init if setting.decoding == "jacobi" else None,
         "refine": setting.refine,
         "temporal_ensemble": setting.temporal_ensemble,
+        "compiled": setting.compiled,
         "chunk_size": setting.chunk_size,
         "episodes": len(results),
         "seeds": [r.seed for r in results],
@@ -211,7 +217,10 @@ def evaluate(
     finally:
         bar.close()
         env.close()
-    references = {s.chunk_size: r for s, r in zip(filled, results) if s.decoding == "autoregressive"}
+    ar = sorted((s.compiled, i) for i, s in enumerate(filled) if s.decoding == "autoregressive")  # eager AR first
+    references: dict[int | None, list[EpisodeResult]] = {}
+    for _, i in ar:
+        references.setdefault(filled[i].chunk_size, results[i])
     return [summarize(env_name, s, r, references.get(s.chunk_size)) for s, r in zip(filled, results)]
 
 

@@ -30,6 +30,7 @@ from ..actions import ActionNormalizer, ActionTokenizer
 from ..api import DECODINGS, enable
 from ..chunking import ChunkFormat, check_format, parse_chunks
 from ..io import atomic_directory
+from ..static import compiled_ar_kwargs
 from .configuration_vla import VLAConfig
 from .processor_vla import Images, VLAProcessor
 from .tokenizer_vla import VLATokenIds, build_vla_tokenizer, check_action_vocab, token_ids
@@ -165,6 +166,14 @@ class ActionGrammar(LogitsProcessor):
             allowed[self.fmt.end_token_id] = True
         return scores.masked_fill(~allowed, float("-inf"))
 
+    def process_window(self, window_ids: torch.LongTensor, scores: torch.FloatTensor, base: int) -> torch.FloatTensor:
+        """Scores ``[B, r, V]`` of a Jacobi window whose position i follows ``base + i`` ids, in one masked fill."""
+        position = base - self.prompt_length + torch.arange(scores.shape[1], device=scores.device)
+        vocab = torch.arange(scores.shape[-1], device=scores.device)
+        action = (vocab >= self.first_action_id) & (vocab < self.vocab_size)
+        allowed = torch.where((position < self.fmt.n_action_tokens)[:, None], action, vocab == self.fmt.end_token_id)
+        return scores.masked_fill(~allowed, float("-inf"))
+
 
 # --------------------------------------------------------------------------------------------------
 # policy
@@ -205,10 +214,15 @@ def shifted_chunk(previous: ArrayLike, executed: int, extrapolate: bool = False)
 
 
 class _ForwardClock:
-    """Counts the model's forward calls and notes when the first one (the prefill) returned."""
+    """Counts the model's forward calls and notes when the first one (the prefill) returned.
 
-    def __init__(self, model: torch.nn.Module) -> None:
+    ``once``: the hook removes itself after the prefill, so that no hook sits on a forward that
+    transformers compiles for the decoding steps (passes are then counted from the output).
+    """
+
+    def __init__(self, model: torch.nn.Module, once: bool = False) -> None:
         self.model = model
+        self.once = once
         self.calls = 0
         self.start = self.first_end = self.end = 0.0
 
@@ -216,6 +230,8 @@ class _ForwardClock:
         self.calls += 1
         if self.calls == 1:
             self.first_end = time.perf_counter()
+            if self.once:
+                self._handle.remove()
 
     def __enter__(self) -> _ForwardClock:
         self._handle = self.model.register_forward_hook(self._hook)
@@ -369,11 +385,13 @@ class VLAPolicy:
         seed: int | None = 0,
         constrained: bool = False,
         refine: Any = None,
+        compile: bool = False,
     ) -> tuple[torch.LongTensor, dict[str, Any]]:
         """Generated ids ``[B, <= m * D + 1]`` for a processor batch, with decoding counters and timings.
 
         ``horizon``, ``init`` and ``seed`` only steer Jacobi's speed, never its output; autoregressive
-        decoding ignores them.
+        decoding ignores them. ``compile``: Jacobi's fixed-shape compiled path (``static``), or for
+        autoregressive decoding transformers' static cache with a compiled forward.
         """
         if decoding not in DECODINGS:
             raise ValueError(f"unknown decoding {decoding!r}: use one of {DECODINGS}")
@@ -394,15 +412,21 @@ class VLAPolicy:
             options.update(horizon=horizon, init=init, init_token_ids=action_ids, seed=seed)
             if refine is not None:
                 options["refine"] = refine
-        with torch.no_grad(), _ForwardClock(self.model) as clock:
+            options["compile"] = compile
+        elif compile:
+            options.update(compiled_ar_kwargs(device))
+        with torch.no_grad(), _ForwardClock(self.model, once=True) as clock:
             out = self.model.generate(**inputs, decoding=decoding, **options)
         new = out.sequences[:, prompt_length:]
+        jacobi = getattr(out, "jacobi", None)
+        passes = jacobi.forward_passes if jacobi is not None else int(new.shape[1]) - 1  # AR: all tokens but the last
         stats = {
             "decoding": decoding,
             "batch_size": int(new.shape[0]),
             "new_tokens": int(new.shape[1]),
-            "forward_passes": clock.calls - 1,
-            **_counters(getattr(out, "jacobi", None), clock.calls - 1),
+            "forward_passes": passes,
+            "compiled": compile,
+            **_counters(jacobi, passes),
             "prefill_time_s": clock.first_end - clock.start,
             "decode_time_s": clock.end - clock.first_end,
             "constrained": constrained,
@@ -423,6 +447,7 @@ class VLAPolicy:
         constrained: bool = False,
         on_malformed: str = "raise",
         refine: Any = None,
+        compile: bool = False,
     ) -> tuple[NDArray[np.float64], dict[str, Any]]:
         """Action chunks ``[B, m, D]`` (raw units) for a batch of observations, and decoding stats.
 
@@ -435,6 +460,7 @@ class VLAPolicy:
         ``MalformedChunkError`` naming the row; "constrained" decodes the malformed rows again with the
         grammar mask and lists them in ``stats["fallback_rows"]``. Falling back to plain AR would not
         help: Jacobi's output *is* the AR output, so AR would return the same malformed chunk.
+        compile: the compiled static-cache path (Jacobi: ``static``; AR: transformers' own recipe).
 
         stats: forward passes after the prefill, iterations per block, fixed tokens, token ids, and the
         seconds spent preprocessing, in the prefill, decoding and detokenising; ``tokens_per_s`` counts
@@ -446,7 +472,8 @@ class VLAPolicy:
         batch = self.processor(images, instructions, states)
         prepared = time.perf_counter()
         spec = self._init_spec(init, warm_start, len(images))
-        decode = self._decoder(batch, decoding=decoding, horizon=horizon, init=spec, seed=seed, refine=refine)
+        options = {"horizon": horizon, "init": spec, "seed": seed, "refine": refine, "compile": compile}
+        decode = self._decoder(batch, decoding=decoding, **options)
         ids, stats = decode(list(range(len(images))), constrained)
         detokenize_start = time.perf_counter()
         actions, valid, _ = self.decode_tokens(ids.cpu().numpy())

@@ -1,0 +1,217 @@
+"""Fixed-shape Jacobi passes on a static cache: one compiled forward serves every pass.
+
+The eager loop feeds ``r = n - solved`` positions per pass and crops the cache, so each pass has
+another shape: a compiled forward would recompile and a CUDA graph could not be captured. Here
+every pass feeds exactly ``width`` positions (the open guesses, then filler that nothing reads),
+writes them at ``past .. past + width - 1`` of a preallocated :class:`~transformers.StaticCache`
+and then moves the write offset back to the committed length. Nothing stale is ever read: with
+causal attention a query at position p only sees keys <= p, and every key in ``past .. p`` was
+written by the same pass; the next pass starts at the new ``past`` and overwrites what the last
+one left behind. The attention mask spans the whole cache from the start (future columns are
+hidden by causality), and position ids are computed, not concatenated, so the inputs of every
+pass have the same shapes and the same tensors back the cache: no recompiles across passes,
+blocks, chunks or observations.
+
+The cache and the compiled forward are remembered per model (weakly, so an enabled model still
+deep-copies and pickles) and reused while batch size, dtype and length fit.
+"""
+
+from __future__ import annotations
+
+import inspect
+import weakref
+from collections.abc import Mapping
+from functools import cache
+from typing import Any
+
+import torch
+
+from .cache import rollback
+
+__all__ = [
+    "CompileSpec",
+    "StaticBlocks",
+    "check_static",
+    "compile_options",
+    "compiled_ar_kwargs",
+    "compiled_forward",
+    "static_cache",
+]
+
+CompileSpec = bool | Mapping[str, Any] | None
+
+# per-token inputs that a decoding step of some families needs beyond ids, mask and positions
+_STEP_INPUTS = ("token_type_ids", "mm_token_type_ids", "rope_deltas", "cache_position_offset")
+_LENGTH_STEP = 64  # caches grow in steps of this many positions, so nearby lengths share one graph
+
+_compiled: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_caches: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def compile_options(spec: CompileSpec, device: torch.device) -> dict[str, Any] | None:
+    """``torch.compile`` keywords for ``compile=spec``; None for the eager path.
+
+    True picks ``mode="reduce-overhead"`` on CUDA (it captures CUDA graphs) and the default mode
+    elsewhere, with static shapes (``dynamic=False``: another horizon or batch size is another graph,
+    never a symbolic-shape one); a mapping is passed to ``torch.compile`` as it is (e.g.
+    ``{"backend": "eager"}``).
+    """
+    if spec is None or spec is False:
+        return None
+    if spec is True:
+        return (
+            {"mode": "reduce-overhead", "dynamic": False} if torch.device(device).type == "cuda" else {"dynamic": False}
+        )
+    if isinstance(spec, Mapping):
+        return dict(spec)
+    raise TypeError(f"compile must be True, False or a dict of torch.compile keywords, got {spec!r}")
+
+
+def compiled_ar_kwargs(device: torch.device) -> dict[str, Any]:
+    """generate keywords for transformers' own compiled AR: a static cache and its compiled forward.
+
+    generate compiles only on accelerators unless told otherwise; the flag makes the same recipe
+    run on a CPU, so that a CPU benchmark compares against it too.
+    """
+    from transformers.generation.configuration_utils import CompileConfig
+
+    config = CompileConfig()
+    if torch.device(device).type == "cpu":
+        config._compile_all_devices = True
+    return {"cache_implementation": "static", "compile_config": config}
+
+
+def compiled_forward(model: Any, options: Mapping[str, Any]) -> Any:
+    """``torch.compile(model.forward, **options)``, built once per model and options."""
+    key = tuple(sorted((k, repr(v)) for k, v in options.items()))
+    per_model = _compiled.setdefault(model, {})
+    if key not in per_model:
+        per_model[key] = torch.compile(model.forward, **options)
+    return per_model[key]
+
+
+def check_static(model: Any, model_kwargs: Mapping[str, Any]) -> None:
+    """Refuse, with the reason, a model whose decoding steps need more than ids, mask and positions."""
+    name = type(model).__name__
+    extra = [k for k in _STEP_INPUTS if model_kwargs.get(k) is not None]
+    if extra:
+        raise ValueError(
+            f"compile=True feeds decoding steps input ids, attention mask and position ids only; {name} also "
+            f"needs {extra} per step. Use compile=False (the eager Jacobi path) for this model."
+        )
+    if not _forward_takes(type(model), "position_ids"):
+        raise ValueError(f"compile=True needs a forward that takes position_ids; {name}.forward does not")
+    if getattr(model.config, "is_encoder_decoder", False):
+        raise ValueError(f"compile=True supports decoder-only models; {name} is an encoder-decoder")
+
+
+def static_cache(model: Any, batch_size: int, length: int) -> Any:
+    """An empty :class:`~transformers.StaticCache` for ``batch_size`` rows of at least ``length`` positions.
+
+    The previous one is reset and reused when it fits (same tensors, so the compiled graph and any
+    CUDA graph stay valid); otherwise a longer one is allocated, rounded up to a multiple of 64.
+    """
+    from transformers import StaticCache
+
+    dtype = next(model.parameters()).dtype
+    device = next(model.parameters()).device
+    old = _caches.get(model)
+    if old is not None:
+        fits = old["batch"] == batch_size and old["dtype"] == dtype and old["device"] == device
+        if fits and old["length"] >= length:
+            old["cache"].reset()
+            return old["cache"]
+    length = -(-length // _LENGTH_STEP) * _LENGTH_STEP
+    params = inspect.signature(StaticCache.__init__).parameters
+    kwargs: dict[str, Any] = {"config": model.config, "max_cache_len": length}
+    if "max_batch_size" in params:  # 4.57 allocates eagerly and asks for the batch, dtype and device
+        kwargs.update(max_batch_size=batch_size, dtype=dtype, device=device)
+    made = StaticCache(**kwargs)
+    kinds = sorted({type(layer).__name__ for layer in getattr(made, "layers", ()) if not _plain_static(layer)})
+    if kinds:
+        raise ValueError(
+            f"compile=True supports full-attention static caches; {type(model).__name__}'s has {kinds} layers "
+            "(sliding-window or recurrent), whose write offset a fixed-width pass cannot rewind. Use compile=False."
+        )
+    _caches[model] = {"cache": made, "batch": batch_size, "dtype": dtype, "device": device, "length": length}
+    return made
+
+
+def static_length(cache: Any) -> int:
+    """Positions a static cache can hold."""
+    for holder in (cache, *getattr(cache, "layers", ())):
+        if getattr(holder, "max_cache_len", None) is not None:
+            return int(holder.max_cache_len)
+    return int(cache.get_max_cache_shape())
+
+
+class StaticBlocks:
+    """A :class:`~pdvla_generate.fixed_point.BlockModel` whose passes all have one shape, on a static cache.
+
+    ``forward`` is the model's forward, compiled or not; ``width`` the positions every pass feeds
+    (the horizon); ``prompt_mask`` the ``[batch, prompt]`` attention mask of the prefill (None: no
+    padding). The cache must hold ``prompt + new tokens + width`` positions.
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        forward: Any,
+        key: str,
+        cache: Any,
+        width: int,
+        prompt_ids: torch.LongTensor,
+        prompt_mask: torch.Tensor | None,
+    ) -> None:
+        self.forward = forward
+        self.key = key
+        self.cache = cache
+        self.width = int(width)
+        batch, prompt = prompt_ids.shape
+        device = prompt_ids.device
+        total = static_length(cache)
+        self.mask = torch.ones(batch, total, dtype=torch.long, device=device)
+        pads = torch.zeros(batch, dtype=torch.long, device=device)
+        if prompt_mask is not None:
+            self.mask[:, :prompt] = prompt_mask.to(device=device, dtype=torch.long)
+            pads = prompt - self.mask[:, :prompt].sum(-1)  # generate counts positions over real tokens only
+        self.offsets = torch.arange(self.width, device=device)[None, :] - pads[:, None]
+        self.window = torch.zeros(batch, self.width, dtype=torch.long, device=device)
+        self.takes_cache_position = _forward_takes(type(model), "cache_position")  # 4.x writes by it
+        self.cudagraphs = hasattr(forward, "_torchdynamo_orig_callable") and torch.device(device).type == "cuda"
+
+    def run(self, sequence: torch.LongTensor, r: int, past: int) -> torch.Tensor:
+        if r > self.width:
+            raise ValueError(f"a pass of {r} tokens does not fit the fixed window of {self.width}")
+        self.window[:, :r] = sequence[:, -r:]
+        self.window[:, r:] = sequence[:, -1:]  # filler: read by no open position
+        inputs: dict[str, Any] = {
+            "input_ids": self.window,
+            "attention_mask": self.mask,
+            "position_ids": self.offsets + past,
+            self.key: self.cache,
+            "use_cache": True,
+            "return_dict": True,
+        }
+        if self.takes_cache_position:
+            inputs["cache_position"] = torch.arange(past, past + self.width, device=self.window.device)
+        if self.cudagraphs:
+            torch.compiler.cudagraph_mark_step_begin()
+        logits = self.forward(**inputs).logits
+        return logits[:, :r].clone()  # a CUDA graph overwrites its outputs on the next replay
+
+    def keep(self, past: int, fed: int, kept: int) -> None:
+        self.cache = rollback(self.cache, past + self.width, past + kept)
+
+
+def _plain_static(layer: Any) -> bool:
+    return (
+        getattr(layer, "sliding_window", None) is None
+        and "Sliding" not in type(layer).__name__
+        and not any(hasattr(layer, name) for name in ("conv_states", "recurrent_states"))
+    )
+
+
+@cache
+def _forward_takes(cls: type, name: str) -> bool:
+    return name in inspect.signature(cls.forward).parameters
