@@ -17,7 +17,7 @@ from packaging.version import Version
 from test_multitoken import free_run
 
 from pdvla_generate.fixed_point import Output
-from pdvla_generate.static import StaticBlocks, compile_options
+from pdvla_generate.static import StaticBlocks, compile_options, pass_widths
 from pdvla_generate.tiny import PAD_TOKEN_ID
 
 TRACED = {"backend": "eager"}
@@ -133,7 +133,7 @@ def test_inductor_compiled_path_is_exact_and_compiles_once():
         jac = jacobi(m, kwargs, 21, 21, compile=True)
         outputs.append(same(ar, jac))
     assert outputs == [True, True, True]
-    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == len(pass_widths(21)) == 3  # one per width
 
 
 def test_stale_cache_entries_change_the_output(monkeypatch):
@@ -149,7 +149,7 @@ def test_stale_cache_entries_change_the_output(monkeypatch):
     assert same(ar, jacobi(m, kwargs, 10, 6, compile=TRACED))
 
     def keep_rejected(self, past, fed, kept):
-        self.cache = rollback(self.cache, past + self.width, past + fed)
+        self.cache = rollback(self.cache, past + self.fed, past + fed)
 
     monkeypatch.setattr(StaticBlocks, "keep", keep_rejected)
     assert not same(ar, jacobi(m, kwargs, 10, 6, compile=TRACED))
@@ -164,7 +164,7 @@ def test_wrong_positions_change_the_output(monkeypatch):
 
     def unpadded(self, *args, **kw):
         init(self, *args, **kw)
-        self.offsets = torch.arange(self.width)[None, :].expand_as(self.offsets)
+        self.offsets = {w: torch.arange(w)[None, :].expand_as(o) for w, o in self.offsets.items()}
 
     monkeypatch.setattr(StaticBlocks, "__init__", unpadded)
     assert not same(ar, jacobi(m, kwargs, 30, 6, compile=TRACED))
@@ -179,6 +179,32 @@ def test_models_the_compiled_path_cannot_take_are_refused(arch, message):
     with pytest.raises(ValueError, match=message) as err:
         jacobi(m, inputs(m, seed=0), 10, 5, compile=TRACED)
     assert "compile=False" in str(err.value)
+
+
+def test_pass_widths_halve_down_to_four():
+    assert pass_widths(21) == (21, 11, 6)
+    assert pass_widths(71) == (71, 36, 18, 9, 5)
+    assert pass_widths(8) == (8, 4) and pass_widths(3) == (3,) and pass_widths(1) == (1,)
+
+
+def test_narrow_passes_feed_the_narrowest_width_that_holds_them(monkeypatch):
+    """A pass with r open positions feeds min{w >= r}: the late passes of a block are cheap."""
+    fed = []
+    run = StaticBlocks.run
+
+    def spy(self, sequence, r, past):
+        out = run(self, sequence, r, past)
+        fed.append((r, self.fed))
+        return out
+
+    monkeypatch.setattr(StaticBlocks, "run", spy)
+    m = model("llama")
+    kwargs = inputs(m, seed=4)
+    out = jacobi(m, kwargs, 22, 21, compile=TRACED)
+    assert same(m.generate(**kwargs, max_new_tokens=22, **TOKENS), out)
+    decoding = fed[-out.jacobi.forward_passes :]  # not the warm-up passes of a first call
+    assert decoding and all(w == min(x for x in pass_widths(21) if x >= r) for r, w in decoding)
+    assert {w for _, w in decoding} == {21, 11, 6}
 
 
 def test_compile_option_values():

@@ -7,6 +7,7 @@ from .cache import CacheRollbackError
 from .guesses import NgramPool, StepExtrapolation, make_initial_guess
 from .jacobi import accepted_length, jacobi_generate
 from .sampling import GumbelNoise, sampling_processors
+from .static import compiled_ar_kwargs
 from .stats import JacobiDecoderOnlyOutput, JacobiStats
 from .support import UnsupportedModelError
 
@@ -26,6 +27,7 @@ __all__ = [
     "UnsupportedModelError",
     "__version__",
     "accepted_length",
+    "compiled_ar_kwargs",
     "custom_generate_path",
     "disable",
     "enable",

@@ -219,6 +219,7 @@ def jacobi_generate(
         forward = compiled_forward(model, compiled)
         mask = model_kwargs.get("attention_mask")
         blocks = StaticBlocks(model, forward, key, model_kwargs[key], stats.horizon, input_ids, mask)
+        blocks.warm_up(out.ids, past)
     decode_blocks(out, blocks, options, stats, vocab_size, generation_config, logits_processor, past, blocks.cache)
     return finish(model, out, blocks.cache, key, stats, start, generation_config)
 

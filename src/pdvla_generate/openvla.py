@@ -161,6 +161,11 @@ def language_model_generate(model: Any, *args: Any, **kwargs: Any) -> JacobiDeco
     start = time.perf_counter()
     kwargs = dict(kwargs)
     options = JacobiOptions.pop_from(kwargs)
+    if options.compile:
+        raise ValueError(
+            "compile=True (the fixed-shape static-cache path) runs through transformers' generate and the model's "
+            "own forward; OpenVLA's class decodes through its language_model instead, so it runs eager: drop compile"
+        )
     input_ids = _check_input_ids(args, kwargs)
     config, processors, criteria, model_kwargs = greedy_setup(model, input_ids, kwargs)
     check_generation_config(config)

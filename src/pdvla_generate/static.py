@@ -35,6 +35,7 @@ __all__ = [
     "compile_options",
     "compiled_ar_kwargs",
     "compiled_forward",
+    "pass_widths",
     "static_cache",
 ]
 
@@ -145,12 +146,30 @@ def static_length(cache: Any) -> int:
     return int(cache.get_max_cache_shape())
 
 
-class StaticBlocks:
-    """A :class:`~pdvla_generate.fixed_point.BlockModel` whose passes all have one shape, on a static cache.
+def pass_widths(width: int, smallest: int = 4) -> tuple[int, ...]:
+    """The fixed shapes a block of ``width`` is fed in: ``width``, then halvings down to ``smallest``.
 
-    ``forward`` is the model's forward, compiled or not; ``width`` the positions every pass feeds
-    (the horizon); ``prompt_mask`` the ``[batch, prompt]`` attention mask of the prefill (None: no
-    padding). The cache must hold ``prompt + new tokens + width`` positions.
+    Late passes of a block have few open positions; feeding them a window a half or a quarter as wide
+    saves compute where a pass's cost grows with its width (CPUs, large batches), at the price of a
+    handful of graphs compiled once each.
+    """
+    widths = [int(width)]
+    while (widths[-1] + 1) // 2 >= smallest:
+        widths.append((widths[-1] + 1) // 2)
+    return tuple(widths)
+
+
+_warm: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+class StaticBlocks:
+    """A :class:`~pdvla_generate.fixed_point.BlockModel` whose passes take a few fixed shapes, on a static cache.
+
+    ``forward`` is the model's forward, compiled or not; ``width`` the most positions a pass feeds
+    (the horizon): a pass with ``r`` open positions feeds the narrowest of :func:`pass_widths` that
+    holds them. ``prompt_mask`` is the ``[batch, prompt]`` attention mask of the prefill (None: no
+    padding). The cache must hold ``prompt + new tokens + width`` positions. The first use of a shape
+    set runs each width once (its compilation), so that no later pass compiles.
     """
 
     def __init__(
@@ -163,10 +182,12 @@ class StaticBlocks:
         prompt_ids: torch.LongTensor,
         prompt_mask: torch.Tensor | None,
     ) -> None:
+        self.model = model
         self.forward = forward
         self.key = key
         self.cache = cache
-        self.width = int(width)
+        self.widths = pass_widths(width)
+        self.fed = self.widths[0]
         batch, prompt = prompt_ids.shape
         device = prompt_ids.device
         total = static_length(cache)
@@ -175,33 +196,46 @@ class StaticBlocks:
         if prompt_mask is not None:
             self.mask[:, :prompt] = prompt_mask.to(device=device, dtype=torch.long)
             pads = prompt - self.mask[:, :prompt].sum(-1)  # generate counts positions over real tokens only
-        self.offsets = torch.arange(self.width, device=device)[None, :] - pads[:, None]
-        self.window = torch.zeros(batch, self.width, dtype=torch.long, device=device)
+        self.offsets = {w: torch.arange(w, device=device)[None, :] - pads[:, None] for w in self.widths}
+        self.windows = {w: torch.zeros(batch, w, dtype=torch.long, device=device) for w in self.widths}
         self.takes_cache_position = _forward_takes(type(model), "cache_position")  # 4.x writes by it
         self.cudagraphs = hasattr(forward, "_torchdynamo_orig_callable") and torch.device(device).type == "cuda"
 
+    def warm_up(self, sequence: torch.LongTensor, past: int) -> None:
+        """Run every width once from ``past`` and take it back (what it wrote is overwritten before it is read)."""
+        shapes = (id(self.forward), self.widths, self.mask.shape)
+        done = _warm.setdefault(self.model, set())
+        if shapes in done:
+            return
+        for width in self.widths:
+            self.run(sequence[:, -1:].expand(-1, width), width, past)
+            self.keep(past, width, 0)
+        done.add(shapes)
+
     def run(self, sequence: torch.LongTensor, r: int, past: int) -> torch.Tensor:
-        if r > self.width:
-            raise ValueError(f"a pass of {r} tokens does not fit the fixed window of {self.width}")
-        self.window[:, :r] = sequence[:, -r:]
-        self.window[:, r:] = sequence[:, -1:]  # filler: read by no open position
+        if r > self.widths[0]:
+            raise ValueError(f"a pass of {r} tokens does not fit the fixed window of {self.widths[0]}")
+        self.fed = min(w for w in self.widths if w >= r)
+        window = self.windows[self.fed]
+        window[:, :r] = sequence[:, -r:]
+        window[:, r:] = sequence[:, -1:]  # filler: read by no open position
         inputs: dict[str, Any] = {
-            "input_ids": self.window,
+            "input_ids": window,
             "attention_mask": self.mask,
-            "position_ids": self.offsets + past,
+            "position_ids": self.offsets[self.fed] + past,
             self.key: self.cache,
             "use_cache": True,
             "return_dict": True,
         }
         if self.takes_cache_position:
-            inputs["cache_position"] = torch.arange(past, past + self.width, device=self.window.device)
+            inputs["cache_position"] = torch.arange(past, past + self.fed, device=window.device)
         if self.cudagraphs:
             torch.compiler.cudagraph_mark_step_begin()
         logits = self.forward(**inputs).logits
         return logits[:, :r].clone()  # a CUDA graph overwrites its outputs on the next replay
 
     def keep(self, past: int, fed: int, kept: int) -> None:
-        self.cache = rollback(self.cache, past + self.width, past + kept)
+        self.cache = rollback(self.cache, past + self.fed, past + kept)
 
 
 def _plain_static(layer: Any) -> bool:

@@ -277,3 +277,10 @@ def test_sampling_equals_the_ar_sample_with_the_same_noise(horizon):
         differs += not torch.equal(sample, greedy_ids(m, inputs, 7))
         other_seed += not torch.equal(sample, m.generate(ids, pixel_values=pixels, seed=seed + 1, **warp))
     assert differs and other_seed  # it really samples, and the noise decides the sample
+
+
+def test_compile_is_refused_with_the_reason():
+    """The compiled path needs the model's own forward in generate; OpenVLA's route says so instead of ignoring it."""
+    m, inputs = vla(), prompt(0)
+    with pytest.raises(ValueError, match="drop compile"):
+        jacobi_ids(m, inputs, 7, horizon=7, compile=True)

@@ -188,6 +188,23 @@ def test_closed_loop_jacobi_gives_ar_actions_on_every_seed(so101_checkpoint):
         assert r["tokens_per_s"] == pytest.approx(r["chunks"] * 21 / r["compute_time_s"])
 
 
+def test_closed_loop_compiled_settings_give_ar_actions(so101_checkpoint):
+    """PDVLAConfig.compile through LeRobot's select_action: transformers' compiled AR and Jacobi's compiled path;
+    the eager AR is the reference whatever the order, and compiled Jacobi's ratio is taken to compiled AR."""
+    from pdvla_generate.sim.cli import demo_ratios
+
+    policy = PDVLAPolicy.from_pretrained(str(so101_checkpoint))
+    settings = [Setting("autoregressive", chunk_size=5, compiled=True), Setting("autoregressive", chunk_size=5),
+                Setting("jacobi", 21, "warm_start", 5, "ngram", compiled=True)]  # fmt: skip
+    records = evaluate(policy, lambda: make_so101_env(32, max_steps=12), "so101", settings, [0, 1], progress=False)
+    assert [r["setting"] for r in records] == ["AR c5 compiled", "AR c5", "Jacobi h21 warm_start+ngram c5 compiled"]
+    assert [r["same_actions_as_ar"] for r in records] == [True, None, True]
+    assert records[2]["compiled"] and records[2]["forward_passes_per_chunk"] < 20
+    assert records[0]["warmup_s"] > 0 and records[1]["warmup_s"] is None  # compilation is kept out of the Hz
+    (line,) = demo_ratios(records)
+    assert f"{records[2]['hz'] / records[0]['hz']:.2f}x AR" in line
+
+
 def test_same_actions_check_can_fail():
     from pdvla_generate.sim.evaluate import EpisodeResult
 

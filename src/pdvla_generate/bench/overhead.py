@@ -73,10 +73,12 @@ def measure(
     report = {}
     for name, values in times.items():
         ms = 1000 * statistics.median(values)
+        ref = fast_ar if "compiled" in name else ar_ms  # the AR of the same regime
+        one_token = passes[name] == passes["AR"]  # Jacobi at horizon 1: the same forwards as AR
         report[name] = {
             "ms_per_chunk": ms,
             "passes": passes[name],
-            "ms_per_pass": ms / max(passes[name], 1),
+            "extra_ms_per_pass": (ms - ref) / passes[name] if one_token and ref and "Jacobi" in name else None,
             "vs_ar": ms / ar_ms,
             "vs_compiled_ar": ms / fast_ar if fast_ar else None,
             "first_call_s": first[name],
@@ -99,15 +101,21 @@ def vla_inputs(policy: Any, device: torch.device | str = "cpu") -> dict[str, tor
     }
 
 
+def _cell(value: float | None, fmt: str) -> str:
+    return "-" if value is None else format(value, fmt)
+
+
 def markdown(report: dict[str, Any]) -> str:
     rows = [
-        f"| {label} | {run['ms_per_chunk']:.2f} | {run['passes']} | {run['ms_per_pass']:.3f} | {run['vs_ar']:.2f}x | "
+        f"| {label} | {run['ms_per_chunk']:.2f} | {run['passes']} | {_cell(run.get('extra_ms_per_pass'), '+.3f')} | "
+        f"{run['vs_ar']:.2f}x | "
         f"{'-' if run['vs_compiled_ar'] is None else format(run['vs_compiled_ar'], '.2f') + 'x'} | "
         f"{run['first_call_s']:.1f} | {'yes' if run['same_tokens_as_ar'] else 'NO'} |"
         for label, run in report["runs"].items()
     ]
     head = (
-        "| decoder | ms/chunk | passes | ms/pass | time vs AR | time vs AR compiled | first call s | same tokens |\n"
+        "| decoder | ms/chunk | passes | host ms per pass beyond AR's | time vs AR | time vs AR compiled | "
+        "first call s | same tokens |\n"
         "|---|---|---|---|---|---|---|---|"
     )
     return f"{report['label']} ({report['model']}, machine: {report['machine']['device']})\n\n{head}\n" + "\n".join(

@@ -349,7 +349,7 @@ def _compiled_cells(record: dict[str, Any]) -> str:
 
 def horizon_table(records: Sequence[dict[str, Any]], init: str = "random") -> str:
     """The paper's decoding-horizon table: horizon against fixed tokens, speed and Hz (one init)."""
-    plain = [r for r in ours(records) if r.get("options", "-") == "-"]  # refined decoders run at one horizon
+    plain = [r for r in ours(records) if r.get("options", "-") == "-" and not r.get("compiled")]  # eager, unrefined
     rows = [r for r in plain if r["method"] == "autoregressive" or (r["method"] == "jacobi" and r["init"] == init)]
     head = "| horizon | fixed tokens | tokens/s (mean) | Hz | passes/chunk |\n|---|---|---|---|---|\n"
     body = "".join(

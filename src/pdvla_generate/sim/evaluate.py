@@ -206,6 +206,7 @@ def evaluate(
     pools: dict[int, Any] = {}
     bar = tqdm(total=len(seeds) * len(settings), desc=env_name, disable=not progress)
     try:
+        warmup = {i: warm_up(policy, env, s, int(seeds[0])) for i, s in enumerate(settings) if s.compiled}
         for seed in seeds:
             for i, requested in enumerate(settings):
                 bar.set_postfix(seed=seed, setting=filled[i].label)
@@ -221,7 +222,20 @@ def evaluate(
     references: dict[int | None, list[EpisodeResult]] = {}
     for _, i in ar:
         references.setdefault(filled[i].chunk_size, results[i])
-    return [summarize(env_name, s, r, references.get(s.chunk_size)) for s, r in zip(filled, results)]
+    records = [summarize(env_name, s, r, references.get(s.chunk_size)) for s, r in zip(filled, results)]
+    for i, record in enumerate(records):
+        record["warmup_s"] = warmup.get(i)
+    return records
+
+
+def warm_up(policy: Any, env: Any, setting: Setting, seed: int) -> float:
+    """Seconds of one chunk decoded and thrown away: a compiled setting compiles here, outside the timed episodes."""
+    configure(policy, setting)
+    obs, _ = env.reset(seed=seed)
+    start = time.perf_counter()
+    with torch.no_grad():
+        policy.select_action(policy_batch(obs, env.task))
+    return time.perf_counter() - start
 
 
 def policy_name(record: dict[str, Any]) -> str:
