@@ -10,6 +10,11 @@ exact), refused (a ValueError from this package that names the reason), MISMATCH
 the one outcome that is a bug of ours), crash (an exception inside this package), or the model's own
 greedy generate failing on this tiny build (not ours). Writes ``architectures.{json,md}``. A developer tool
 (minutes); the tests pin the families that matter in ``tests/test_architectures.py``.
+
+``--static`` sweeps the fixed-shape static-cache path of ``compile=True`` instead (run without compiling,
+``compile={"disable": True}``: the shapes, positions, mask and cache rewinding are what can go wrong there,
+not the compiler), into ``architectures_static.{json,md}``; "refused" then includes the families that
+path turns away with their reason.
 """
 
 from __future__ import annotations
@@ -102,7 +107,7 @@ def _alarm(signum: int, frame: Any) -> None:
     raise Timeout
 
 
-def check(model: Any) -> dict[str, Any]:
+def check(model: Any, jacobi_options: dict[str, Any] | None = None) -> dict[str, Any]:
     ids = torch.randint(10, min(vocab_size(model), 1000), (1, 6), generator=torch.Generator().manual_seed(0))
     kwargs = dict(input_ids=ids, attention_mask=torch.ones_like(ids), max_new_tokens=NEW_TOKENS, do_sample=False,
                   min_new_tokens=NEW_TOKENS, return_dict_in_generate=True, output_logits=True)  # fmt: skip
@@ -117,7 +122,7 @@ def check(model: Any) -> dict[str, Any]:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             try:
-                jac = model.generate(**kwargs, decoding="jacobi", horizon=horizon, seed=0)
+                jac = model.generate(**kwargs, decoding="jacobi", horizon=horizon, seed=0, **(jacobi_options or {}))
             except ValueError as err:
                 if "pdvla" in "".join(traceback.format_tb(err.__traceback__)):
                     return {"result": "refused", "detail": str(err)[:200]}
@@ -153,7 +158,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     p.add_argument("--only", default="", help="comma-separated model types")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--timeout", type=int, default=90, help="seconds per class")
+    p.add_argument("--static", action="store_true", help="the fixed-shape static-cache path of compile=True")
     args = p.parse_args(argv)
+    options = {"compile": {"disable": True}} if args.static else {}
     pin_threads()
     transformers.logging.set_verbosity_error()
     only = {t for t in args.only.split(",") if t}
@@ -171,13 +178,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             record.update(result="build failed", detail=f"{type(err).__name__}: {str(err)[:120]}")
         else:
             try:
-                record.update(check(model))
+                record.update(check(model, options))
             except Timeout:
                 record.update(result="timeout", detail=f"over {args.timeout} s")
         finally:
             signal.alarm(0)
         records.append(record)
-    name = "architectures" if not only else "architectures_subset"
+    name = ("architectures_static" if args.static else "architectures") + ("_subset" if only else "")
     atomic_write_json(args.out / f"{name}.json", {"machine": machine_info(), "runs": records})
     atomic_write_text(args.out / f"{name}.md", markdown(records))
     print(markdown(records))

@@ -16,6 +16,7 @@ from helpers import NearAnswer, answer_of, expected_commits, first_index, inputs
 from packaging.version import Version
 from test_multitoken import free_run
 
+import pdvla_generate as pg
 from pdvla_generate.fixed_point import Output
 from pdvla_generate.static import StaticBlocks, compile_options, pass_widths
 from pdvla_generate.tiny import PAD_TOKEN_ID
@@ -179,6 +180,29 @@ def test_models_the_compiled_path_cannot_take_are_refused(arch, message):
     with pytest.raises(ValueError, match=message) as err:
         jacobi(m, inputs(m, seed=0), 10, 5, compile=TRACED)
     assert "compile=False" in str(err.value)
+
+
+def test_non_causal_models_are_refused():
+    """The mask spans the whole cache and only causality hides what lies past a query: a BERT-style decoder
+    (which the eager path decodes one token per pass) gets a refusal naming the reason."""
+    from transformers import BertConfig, BertLMHeadModel
+
+    sizes = {"hidden_size": 32, "num_hidden_layers": 1, "num_attention_heads": 2, "intermediate_size": 64}
+    config = BertConfig(vocab_size=100, **sizes)
+    m = pg.enable(BertLMHeadModel(config).eval())
+    ids = torch.randint(5, 100, (1, 6), generator=torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="not causal.*compile=False"):
+        m.generate(input_ids=ids, max_new_tokens=4, do_sample=False, decoding="jacobi", compile=TRACED)
+
+
+def test_a_models_failure_on_the_static_path_is_one_clear_error(monkeypatch):
+    def fails(self, sequence, r, past):
+        raise RuntimeError("shapes cannot be multiplied")
+
+    monkeypatch.setattr(StaticBlocks, "run", fails)
+    m = model("llama")
+    with pytest.raises(pg.UnsupportedModelError, match="LlamaForCausalLM.*shapes cannot be multiplied.*compile=False"):
+        jacobi(m, inputs(m), 8, 4, compile=TRACED)
 
 
 def test_pass_widths_halve_down_to_four():

@@ -23,7 +23,16 @@ from .compat import cache_key, extend_kwargs, output_cache, prefill, window_inpu
 from .fixed_point import Output, accepted_length, emit_first, solve_blocks
 from .guesses import InitialGuess, InitSpec, Refiner, make_initial_guess
 from .sampling import add_sampling_noise
-from .static import CompileSpec, StaticBlocks, check_static, compile_options, compiled_forward, static_cache
+from .static import (
+    CompileSpec,
+    StaticBlocks,
+    check_filled,
+    check_static,
+    compile_options,
+    compiled_forward,
+    static_cache,
+    static_failures,
+)
 from .stats import JacobiDecoderOnlyOutput, JacobiStats, remember
 from .support import UnsupportedModelError, check_support, fall_back, no_cache_message, supported_horizon
 
@@ -200,27 +209,30 @@ def jacobi_generate(
 
     compiled = compile_options(compile, input_ids.device)
     if compiled is not None:
-        check_static(model, model_kwargs)
+        check_static(model, model_kwargs, family_reason)
         model_kwargs[key] = static_cache(model, input_ids.shape[0], out.max_length + stats.horizon)
-    outputs, model_kwargs = prefill(model, input_ids, generation_config, model_kwargs)
-    model_kwargs.pop("logits_to_keep", None)
-    cache = output_cache(outputs)
-    model_kwargs[key] = cache if cache is not None else model_kwargs[key]
-    past = cache_length(model_kwargs[key])
-    emit_first(out, logits_processor, outputs.logits[:, -1])
-    vocab_size = outputs.logits.shape[-1]
-    del outputs
-    stats.prefill_time_s = time.perf_counter() - start
+    with static_failures(model, active=compiled is not None):
+        outputs, model_kwargs = prefill(model, input_ids, generation_config, model_kwargs)
+        model_kwargs.pop("logits_to_keep", None)
+        cache = output_cache(outputs)
+        model_kwargs[key] = cache if cache is not None else model_kwargs[key]
+        past = cache_length(model_kwargs[key])
+        emit_first(out, logits_processor, outputs.logits[:, -1])
+        vocab_size = outputs.logits.shape[-1]
+        del outputs
+        stats.prefill_time_s = time.perf_counter() - start
 
-    options = JacobiOptions(horizon, init, init_token_ids, seed, generator, refine, compile)
-    if compiled is None:
-        blocks: _ForwardBlocks | StaticBlocks = _ForwardBlocks(model, key, model_kwargs)
-    else:
-        forward = compiled_forward(model, compiled)
-        mask = model_kwargs.get("attention_mask")
-        blocks = StaticBlocks(model, forward, key, model_kwargs[key], stats.horizon, input_ids, mask)
-        blocks.warm_up(out.ids, past)
-    decode_blocks(out, blocks, options, stats, vocab_size, generation_config, logits_processor, past, blocks.cache)
+        options = JacobiOptions(horizon, init, init_token_ids, seed, generator, refine, compile)
+        if compiled is None:
+            blocks: _ForwardBlocks | StaticBlocks = _ForwardBlocks(model, key, model_kwargs)
+        else:
+            check_filled(model, past, input_ids.shape[1])
+            forward = compiled_forward(model, compiled)
+            mask = model_kwargs.get("attention_mask")
+            blocks = StaticBlocks(model, forward, key, model_kwargs[key], stats.horizon, input_ids, mask)
+            blocks.warm_up(out.ids, past)
+        cache = blocks.cache
+        decode_blocks(out, blocks, options, stats, vocab_size, generation_config, logits_processor, past, cache)
     return finish(model, out, blocks.cache, key, stats, start, generation_config)
 
 

@@ -18,25 +18,30 @@ deep-copies and pickles) and reused while batch size, dtype and length fit.
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import weakref
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from functools import cache
 from typing import Any
 
 import torch
 
 from .cache import rollback
+from .support import UnsupportedModelError
 
 __all__ = [
     "CompileSpec",
     "StaticBlocks",
+    "STATIC_REFUSED",
+    "check_filled",
     "check_static",
     "compile_options",
     "compiled_ar_kwargs",
     "compiled_forward",
     "pass_widths",
     "static_cache",
+    "static_failures",
 ]
 
 CompileSpec = bool | Mapping[str, Any] | None
@@ -91,9 +96,26 @@ def compiled_forward(model: Any, options: Mapping[str, Any]) -> Any:
     return per_model[key]
 
 
-def check_static(model: Any, model_kwargs: Mapping[str, Any]) -> None:
-    """Refuse, with the reason, a model whose decoding steps need more than ids, mask and positions."""
+# families the fixed-shape path decodes wrongly or not at all (found by scripts/architecture_sweep.py --static)
+STATIC_REFUSED = {
+    "paligemma": "attends bidirectionally over its prompt (a prefix-LM mask built from token_type_ids)",
+    "kosmos-2": "adds its own image-position mask (image_embeds_position_mask) to every decoding step",
+    "kosmos-2.5": "adds its own image-position mask (image_embeds_position_mask) to every decoding step",
+}
+
+
+def check_static(model: Any, model_kwargs: Mapping[str, Any], family_reason: str | None = None) -> None:
+    """Refuse, with the reason, a model the fixed-shape path cannot decode exactly.
+
+    The path needs a causal decoder whose steps take ids, mask and positions only: ``family_reason``
+    (``support.check_support``'s reason for one-token passes, e.g. a non-causal model) rules it out,
+    since the mask spans the whole cache and only causality hides the positions past a query.
+    """
     name = type(model).__name__
+    kind = getattr(model.config, "model_type", None)
+    for reason in (family_reason, STATIC_REFUSED.get(kind)):
+        if reason:
+            raise ValueError(f"compile=True cannot decode {name} ({kind}): it {reason}. Use compile=False.")
     extra = [k for k in _STEP_INPUTS if model_kwargs.get(k) is not None]
     if extra:
         raise ValueError(
@@ -136,6 +158,31 @@ def static_cache(model: Any, batch_size: int, length: int) -> Any:
         )
     _caches[model] = {"cache": made, "batch": batch_size, "dtype": dtype, "device": device, "length": length}
     return made
+
+
+@contextlib.contextmanager
+def static_failures(model: Any, active: bool = True) -> Iterator[None]:
+    """A model's own failure on a preallocated static cache or a fixed-width pass becomes one clear error."""
+    if not active:
+        yield
+        return
+    try:
+        yield
+    except (RuntimeError, IndexError) as err:
+        raise UnsupportedModelError(
+            f"compile=True failed in {type(model).__name__} ({getattr(model.config, 'model_type', '?')}): "
+            f"{type(err).__name__}: {err}. Its forward or cache does not run fixed-width passes on a preallocated "
+            "StaticCache; use compile=False (the eager Jacobi path)."
+        ) from err
+
+
+def check_filled(model: Any, past: int, prompt_length: int) -> None:
+    """The prefill must have written one cache position per prompt token (position ids rely on it)."""
+    if past != prompt_length:
+        raise UnsupportedModelError(
+            f"compile=True: {type(model).__name__}'s prefill left {past} positions in the static cache for a "
+            f"{prompt_length}-token prompt, so cache positions are not token positions; use compile=False."
+        )
 
 
 def static_length(cache: Any) -> int:

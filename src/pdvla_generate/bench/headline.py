@@ -58,10 +58,11 @@ def select_headline_runs(
     """Per env, the run to show: the given ``run_ids[env]``, else the run with the most settings.
 
     A run qualifies when it holds an AR record and the paper's setting for the same policy and chunking.
+    Compiled settings are left out: the figure compares decoders on the same eager forward.
     """
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for record in records:
-        if record.get("run_id"):
+        if record.get("run_id") and not record.get("compiled"):
             groups.setdefault(_group_key(record), []).append(dict(record))
     chosen: dict[str, HeadlineRun] = {}
     ranked = sorted(groups.items(), key=lambda kv: (len(kv[1]), kv[0][1]), reverse=True)
