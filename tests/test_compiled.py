@@ -13,6 +13,8 @@ import torch._dynamo
 import torch._dynamo.utils
 import transformers
 from helpers import NearAnswer, answer_of, expected_commits, first_index, inputs, model, same
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from packaging.version import Version
 from test_multitoken import free_run
 
@@ -85,6 +87,29 @@ def test_compiled_batch_rows_ending_inside_one_pass():
     jac = jacobi(m, kwargs, 30, 30, compile=TRACED, eos_token_id=eos, **oracle.options())
     assert same(ar, jac)
     assert jac.jacobi.accepted_per_iteration == expected_commits(wrong, 30, 30, ends)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 10_000),
+    batch=st.integers(1, 3),
+    prompt_len=st.integers(2, 12),
+    max_new=st.integers(1, 40),
+    horizon=st.integers(1, 45),
+    arch=st.sampled_from(["llama", "gpt2", "llava"]),
+)
+def test_property_fixed_shape_path_equals_greedy(seed, batch, prompt_len, max_new, horizon, arch):
+    """Any batch, left padding, prompt length, output length and horizon: the fixed-shape passes (run without
+    compiling, ``compile={"disable": True}``: the shapes, positions and cache rewinding are under test) give AR's
+    tokens and logits."""
+    m = model(arch)
+    kwargs = inputs(m, seed=seed, batch_size=batch, prompt_len=prompt_len, padding=batch > 1)
+    want = {"output_logits": True}
+    ar = m.generate(**kwargs, max_new_tokens=max_new, **TOKENS, **want)
+    jac = jacobi(m, kwargs, max_new, horizon, compile={"disable": True}, seed=seed, **want)
+    assert same(ar, jac)
+    for a, j in zip(ar.logits, jac.logits, strict=True):  # float32 sums over a window in another order: ~1e-4
+        torch.testing.assert_close(j, a, rtol=1e-3, atol=1e-3)
 
 
 def test_compiled_scores_and_logits_equal_greedy():
