@@ -159,6 +159,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--timeout", type=int, default=90, help="seconds per class")
     p.add_argument("--static", action="store_true", help="the fixed-shape static-cache path of compile=True")
+    p.add_argument("--tag", default="", help="appended to the file names, e.g. the transformers release")
     args = p.parse_args(argv)
     options = {"compile": {"disable": True}} if args.static else {}
     pin_threads()
@@ -185,6 +186,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             signal.alarm(0)
         records.append(record)
     name = ("architectures_static" if args.static else "architectures") + ("_subset" if only else "")
+    name += f"_{args.tag}" if args.tag else ""
     atomic_write_json(args.out / f"{name}.json", {"machine": machine_info(), "runs": records})
     atomic_write_text(args.out / f"{name}.md", markdown(records))
     print(markdown(records))

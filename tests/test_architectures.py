@@ -274,3 +274,57 @@ def test_xlm_without_its_fallback_differs(monkeypatch):
     ids = prompts(model, 1)[0]
     with pytest.raises(AssertionError):
         assert_same(decode(model, ids), decode(model, ids, decoding="jacobi", horizon=4))
+
+
+def git_model() -> torch.nn.Module:
+    vision = dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64, image_size=16,
+                  patch_size=8)  # fmt: skip
+    config = transformers.GitConfig(vocab_size=96, hidden_size=32, num_hidden_layers=2, num_attention_heads=2,
+                                    intermediate_size=64, vision_config=vision)  # fmt: skip
+    torch.manual_seed(0)
+    model = transformers.GitForCausalLM(config).eval()
+    with torch.no_grad():
+        for parameter in model.parameters():
+            if parameter.dim() > 1:
+                parameter.mul_(4.0)
+    return pg.enable(model)
+
+
+GIT_WINDOWS_WORK = Version(transformers.__version__) >= Version("5.27")
+
+
+def test_git_is_exact_in_parallel_or_falls_back_where_its_windows_are_wrong():
+    """GIT's multi-token cached forward is wrong before 5.27 (found by the architecture sweep on 5.5.4)."""
+    model = git_model()
+    ar = decode(model, prompts(model, 1)[0])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        jac = decode(model, prompts(model, 1)[0], decoding="jacobi", horizon=4)
+    assert_same(ar, jac)
+    fell_back = any("builds the mask" in str(w.message) for w in caught)
+    assert fell_back is (not GIT_WINDOWS_WORK) is jac.jacobi.fell_back_to_autoregressive
+
+
+@pytest.mark.skipif(
+    not Version("5.5") <= Version(transformers.__version__) < Version("5.27"), reason="measured on 5.5.x"
+)
+def test_git_without_the_fallback_differs(monkeypatch):
+    """Negative control: multi-token windows on this release give another answer than greedy decoding."""
+    from pdvla_generate import support
+
+    monkeypatch.setattr(support, "FALLBACK_BEFORE", {})
+    model = git_model()
+    outcomes = [
+        torch.equal(decode(model, ids).sequences, decode(model, ids, decoding="jacobi", horizon=4).sequences)
+        for ids in prompts(model, 3)
+    ]
+    assert not all(outcomes)
+
+
+def test_a_model_that_keeps_no_cache_is_still_exact():
+    """OpenAI GPT ignores the cache (generate re-reads the sequence): nothing to roll back, AR's output."""
+    torch.manual_seed(0)
+    config = transformers.OpenAIGPTConfig(vocab_size=96, n_embd=32, n_layer=2, n_head=2, n_positions=64)
+    model = pg.enable(transformers.OpenAIGPTLMHeadModel(config).eval())
+    for ids in prompts(model, 2):
+        assert_same(decode(model, ids), decode(model, ids, decoding="jacobi", horizon=4))

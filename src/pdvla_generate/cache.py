@@ -113,6 +113,8 @@ def rollback(cache: Any, current: int, keep: int) -> Any:
 
 def _rollback_layer(layer: Any, current: int, keep: int) -> None:
     drop = current - keep
+    if hasattr(layer, "keys") and layer.keys is None:
+        return  # never written: a model that keeps no cache re-reads the whole sequence (OpenAI GPT)
     if hasattr(layer, "crop"):
         try:
             layer.crop(-drop)  # 4.x: a negative length drops tokens; 5.27: only negative counts

@@ -14,10 +14,13 @@ import warnings
 from typing import Any
 
 import torch
+import transformers
+from packaging.version import Version
 from transformers import PretrainedConfig
 
 __all__ = [
     "FALLBACK",
+    "FALLBACK_BEFORE",
     "REFUSED",
     "UnsupportedModelError",
     "check_support",
@@ -55,6 +58,16 @@ FALLBACK = {
     "idefics": (
         "its gated cross-attention to the image is not recomputed consistently for a multi-token window on a warm "
         "cache (logits drift about 2% of their scale), so only one-token passes reproduce greedy decoding"
+    ),
+}
+
+
+# families whose multi-token cached forward is wrong only before a transformers release: (first good one, why)
+FALLBACK_BEFORE = {
+    "git": (
+        "5.27",
+        "its cached forward builds the mask of a multi-token window on a warm cache wrongly before transformers "
+        "5.27 (greedy tokens differ from horizon 4 on, measured on 5.5.4; exact on 5.27)",
     ),
 }
 
@@ -114,6 +127,8 @@ def check_support(model: Any) -> str | None:
         )
     if kind in FALLBACK:
         return FALLBACK[kind]
+    if kind in FALLBACK_BEFORE and Version(transformers.__version__) < Version(FALLBACK_BEFORE[kind][0]):
+        return FALLBACK_BEFORE[kind][1]
     return None if is_causal(model) else NOT_CAUSAL
 
 
