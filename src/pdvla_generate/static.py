@@ -47,7 +47,7 @@ __all__ = [
 CompileSpec = bool | Mapping[str, Any] | None
 
 # per-token inputs that a decoding step of some families needs beyond ids, mask and positions
-_STEP_INPUTS = ("token_type_ids", "mm_token_type_ids", "rope_deltas", "cache_position_offset")
+_STEP_INPUTS = ("token_type_ids", "mm_token_type_ids", "rope_deltas")
 _LENGTH_STEP = 64  # caches grow in steps of this many positions, so nearby lengths share one graph
 
 _compiled: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -121,6 +121,11 @@ def check_static(model: Any, model_kwargs: Mapping[str, Any], family_reason: str
         raise ValueError(
             f"compile=True feeds decoding steps input ids, attention mask and position ids only; {name} also "
             f"needs {extra} per step. Use compile=False (the eager Jacobi path) for this model."
+        )
+    if any(hasattr(m, "get_rope_index") for m in (model, getattr(model, "model", None)) if m is not None):
+        raise ValueError(
+            f"compile=True computes 1-D position ids per pass; {name} uses multimodal rotary positions "
+            "(get_rope_index), which it does not reproduce. Use compile=False."
         )
     if not _forward_takes(type(model), "position_ids"):
         raise ValueError(f"compile=True needs a forward that takes position_ids; {name}.forward does not")
