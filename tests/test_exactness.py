@@ -132,6 +132,8 @@ def test_property_several_tokens_per_pass(seed, batch, max_new, horizon, wrong):
     expected = expected_commits(cells, max_new, horizon, ends)
     assume(max(expected) > 1)  # a case that commits one token per pass belongs to the tests above
     oracle = NearAnswer(answer_of(ar, prompt, max_new), prompt, cells, m.config.vocab_size)
-    jac = m.generate(**kwargs, **common, decoding="jacobi", horizon=horizon, init=oracle.init, refine=oracle.refine)
+    jac = m.generate(
+        **kwargs, **common, decoding="jacobi", horizon=horizon, init=oracle.init, refine=oracle.refine, per_row=False
+    )  # the joint batch (row by row: tests/test_rows.py)
     assert same(ar, jac)
     assert jac.jacobi.accepted_per_iteration == expected

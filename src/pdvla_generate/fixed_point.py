@@ -113,6 +113,16 @@ class Output:
         return self.scores is not None or self.logits is not None
 
     @property
+    def pad_id(self) -> int:
+        """The padding finished rows emit (0 without one)."""
+        return int(self.pad) if self.pad is not None else 0
+
+    @property
+    def eos_ids(self) -> torch.Tensor | None:
+        """The EOS ids of the stopping criteria (None without an EOS criterion)."""
+        return self._eos
+
+    @property
     def remaining(self) -> int:
         return self.max_length - self.length
 
@@ -170,6 +180,13 @@ class Output:
             if self.keeps_outputs and bool((running & ~self.unfinished).any()):
                 break  # a row just ended: AR feeds it padding from here, so its next scores need another pass
         return len(running_at), torch.stack(running_at, dim=1), done
+
+    def commit_block(self, new: torch.LongTensor) -> tuple[int, torch.Tensor]:
+        """Append a converged block ``[B, n]`` (vectorised outputs only): tokens appended, rows running at each."""
+        emitted, running_at, _ = self._commit_at_once(
+            new, torch.full_like(self.unfinished, new.shape[1], dtype=torch.long)
+        )
+        return emitted, running_at
 
     def _commit_at_once(self, new: torch.LongTensor, accept: torch.LongTensor) -> tuple[int, torch.Tensor, bool]:
         batch, r = new.shape
@@ -258,6 +275,7 @@ def solve_blocks(
             window_ids = out.window(block[:, : r - 1])
             raw = model.run(window_ids, r, past)[:, -r:].to(dtype=torch.float32)
             passes += 1
+            stats.tokens_fed += raw.shape[0] * r
             scores = process_window(logits_processor, window_ids, raw, base)
             new = out.mask_finished(scores.argmax(-1))
             accept = torch.where(out.unfinished, accepted_length(block[:, : r - 1], new[:, : r - 1]), r)

@@ -8,9 +8,8 @@ model's forward as the block model.
 
 from __future__ import annotations
 
-import contextlib
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -22,6 +21,7 @@ from .cache import cache_length, prepare_for_rollback, rollback
 from .compat import cache_key, extend_kwargs, output_cache, prefill, window_inputs
 from .fixed_point import Output, accepted_length, emit_first, solve_blocks
 from .guesses import InitialGuess, InitSpec, Refiner, make_initial_guess
+from .rows import RowForward, per_row_reason, solve_rows
 from .sampling import add_sampling_noise
 from .static import (
     CompileSpec,
@@ -34,7 +34,8 @@ from .static import (
     static_failures,
 )
 from .stats import JacobiDecoderOnlyOutput, JacobiStats, remember
-from .support import UnsupportedModelError, check_support, fall_back, no_cache_message, supported_horizon
+from .support import check_support, fall_back, no_cache_message, supported_horizon, window_errors
+from .width import PassCost, WidthPolicy, width_policy
 
 __all__ = [
     "jacobi_generate",
@@ -51,10 +52,11 @@ __all__ = [
 
 
 def check_horizon(horizon: Any, max_new_tokens: int) -> int:
-    if horizon is None:
+    """The block size: all new tokens by default and for ``"auto"`` (whose passes pick their own width)."""
+    if horizon is None or horizon == AUTO:
         return max(1, max_new_tokens)
     if isinstance(horizon, bool) or not isinstance(horizon, int):
-        raise ValueError(f"horizon must be a positive integer (the Jacobi block size), got {horizon!r}")
+        raise ValueError(f"horizon must be a positive integer (the Jacobi block size) or {AUTO!r}, got {horizon!r}")
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1 (the Jacobi block size), got {horizon}; use 1 for plain AR steps")
     return horizon
@@ -101,6 +103,7 @@ class JacobiOptions:
     generator: torch.Generator | None = None
     refine: Refiner | None = None
     compile: CompileSpec = False
+    per_row: bool = True
 
     def __post_init__(self) -> None:
         check_refine(self.refine)
@@ -121,6 +124,8 @@ class JacobiOptions:
         )
 
 
+AUTO = "auto"
+
 JACOBI_KWARGS = tuple(f.name for f in fields(JacobiOptions))
 
 
@@ -137,30 +142,14 @@ class _ForwardBlocks:
         return self.kwargs[self.key]
 
     def run(self, sequence: torch.LongTensor, r: int, past: int) -> torch.Tensor:
-        with self._window(r):
+        with window_errors(self.model, r):
             step = self.model(**window_inputs(self.model, sequence, r, past, self.kwargs), return_dict=True)
         return step.logits[:, -r:]
 
     def keep(self, past: int, fed: int, kept: int) -> None:
-        with self._window(fed):
+        with window_errors(self.model, fed):
             self.kwargs[self.key] = rollback(self.cache, past + fed, past + kept)
         self.kwargs = extend_kwargs(self.kwargs, kept)
-
-    @contextlib.contextmanager
-    def _window(self, tokens: int) -> Iterator[None]:
-        """A failure of the model's own code on a multi-token window becomes one clear error."""
-        try:
-            yield
-        except (RuntimeError, IndexError) as err:
-            if tokens == 1:
-                raise
-            model = self.model
-            raise UnsupportedModelError(
-                f"decoding='jacobi' failed in a {tokens}-token pass of {type(model).__name__} "
-                f"({getattr(model.config, 'model_type', '?')}): {type(err).__name__}: {err}. Its forward or its "
-                "cache does not take a window of tokens on a warm cache the way Jacobi needs; use "
-                "decoding='autoregressive' (horizon=1 also works, without a speed-up)."
-            ) from err
 
 
 def jacobi_generate(
@@ -176,6 +165,7 @@ def jacobi_generate(
     generator: torch.Generator | None = None,
     refine: Refiner | None = None,
     compile: CompileSpec = False,
+    per_row: bool = True,
     **model_kwargs: Any,
 ) -> JacobiDecoderOnlyOutput | torch.LongTensor:
     """Greedy decoding by Jacobi iteration; pass as ``model.generate(..., custom_generate=jacobi_generate)``.
@@ -188,7 +178,10 @@ def jacobi_generate(
     between passes. With ``do_sample=True`` the output is the sample AR decoding draws with the same
     per-position noise (seeded by ``seed``; see ``sampling``). compile: True runs every pass with
     one shape on a static cache through ``torch.compile(model.forward)`` (``mode="reduce-overhead"``,
-    i.e. CUDA graphs, on CUDA); a dict is passed to ``torch.compile``. See ``static``.
+    i.e. CUDA graphs, on CUDA); a dict is passed to ``torch.compile``. See ``static``. per_row: in a
+    batch, each row commits its own accepted prefix and leaves the forward once done (``rows``;
+    False: the batch commits what every row agrees on). horizon="auto": one block, and each pass
+    feeds the width of least expected seconds per committed token (``width``), down to one token.
     """
     start = time.perf_counter()
     generation_config = generation_config if generation_config is not None else model.generation_config
@@ -203,6 +196,7 @@ def jacobi_generate(
         raise ValueError(no_cache_message(model, model_kwargs))
 
     out = Output.for_generate(input_ids, stopping_criteria, generation_config)
+    auto = horizon == AUTO
     horizon = check_horizon(horizon, out.remaining)
     stats = JacobiStats(horizon=horizon)
     stats.horizon = supported_horizon(model, horizon, stats, family_reason)
@@ -222,9 +216,16 @@ def jacobi_generate(
         del outputs
         stats.prefill_time_s = time.perf_counter() - start
 
-        options = JacobiOptions(horizon, init, init_token_ids, seed, generator, refine, compile)
+        options = JacobiOptions(horizon, init, init_token_ids, seed, generator, refine, compile, per_row)
+        blocks: _ForwardBlocks | StaticBlocks | RowForward
         if compiled is None:
-            blocks: _ForwardBlocks | StaticBlocks = _ForwardBlocks(model, key, model_kwargs)
+            stats.joint_reason = joint_reason(model, model_kwargs, key, out, past, options, stats, auto)
+            stats.per_row = stats.joint_reason is None
+            blocks = (
+                RowForward(model, key, model_kwargs, past)
+                if stats.per_row
+                else _ForwardBlocks(model, key, model_kwargs)
+            )
         else:
             check_filled(model, past, input_ids.shape[1])
             forward = compiled_forward(model, compiled)
@@ -232,8 +233,39 @@ def jacobi_generate(
             blocks = StaticBlocks(model, forward, key, model_kwargs[key], stats.horizon, input_ids, mask)
             blocks.warm_up(out.ids, past)
         cache = blocks.cache
-        decode_blocks(out, blocks, options, stats, vocab_size, generation_config, logits_processor, past, cache)
-    return finish(model, out, blocks.cache, key, stats, start, generation_config)
+        width = auto_width(model, blocks, stats.horizon) if auto and stats.per_row else None
+        decode_blocks(out, blocks, options, stats, vocab_size, generation_config, logits_processor, past, cache, width)
+        if width is not None:
+            stats.widths = width.chosen
+    return finish(model, out, None if stats.per_row else blocks.cache, key, stats, start, generation_config)
+
+
+def joint_reason(
+    model: Any,
+    model_kwargs: dict,
+    key: str,
+    out: Output,
+    past: int,
+    options: JacobiOptions,
+    stats: JacobiStats,
+    auto: bool,
+) -> str | None:
+    """Why the batch commits jointly rather than row by row (None: row by row; see ``rows``)."""
+    if not options.per_row:
+        return "per_row=False"
+    if stats.horizon == 1:
+        return "one token per pass"
+    if not out.vectorised:
+        return "scores, logits or stopping criteria other than length and EOS are returned or checked token by token"
+    reason = per_row_reason(model, model_kwargs, key, out.ids.shape[0], past)
+    return None if reason == "one row" and auto else reason
+
+
+def auto_width(model: Any, blocks: RowForward, horizon: int) -> WidthPolicy:
+    """``horizon="auto"``'s policy, its pass cost measured on this cache the first time this batch size is seen."""
+    rows = len(blocks.rows)
+    key = (rows, str(blocks.mask.device), str(next(model.parameters()).dtype))
+    return width_policy(model, key, horizon, lambda widths: PassCost.measure(blocks.run_and_forget, rows, widths))
 
 
 def decode_blocks(
@@ -246,23 +278,20 @@ def decode_blocks(
     logits_processor: LogitsProcessorList,
     past: int,
     cache: Any = None,
+    width: WidthPolicy | None = None,
 ) -> None:
     """Everything after the prefill, the same for every driver: the initial guess, the check that the
-    cache can roll back (``cache``; None skips it) and the fixed-point loop at ``stats.horizon``."""
+    cache can roll back (``cache``; None skips it) and the fixed-point loop at ``stats.horizon``, row
+    by row when ``blocks`` is a :class:`~pdvla_generate.rows.RowForward` (``width``: its pass widths)."""
     guess = options.guess(vocab_size, generation_config)
     horizon = stats.horizon
     if cache is not None:
         horizon = rollback_horizon(cache, past + out.remaining + horizon + 1, horizon, stats)
-    solve_blocks(
-        out,
-        blocks,
-        past=past,
-        horizon=horizon,
-        guess=guess,
-        logits_processor=logits_processor,
-        stats=stats,
-        refine=options.refine,
-    )
+    common = {"horizon": horizon, "guess": guess, "logits_processor": logits_processor, "stats": stats}
+    if isinstance(blocks, RowForward):
+        solve_rows(out, blocks, **common, refine=options.refine, width=width)
+    else:
+        solve_blocks(out, blocks, past=past, **common, refine=options.refine)
 
 
 def rollback_horizon(cache: Any, max_length: int, horizon: int, stats: JacobiStats) -> int:

@@ -18,9 +18,13 @@ class JacobiStats:
     """Counters of one ``generate`` call.
 
     forward_passes: model calls after the prefill, summed over blocks (AR needs new_tokens - 1).
-    iterations: passes per block. fixed_tokens: tokens that were already right while an earlier
-    token of their block was still wrong, and did not change afterwards (the paper's "fixed
-    tokens"), summed over blocks and rows. accepted_per_iteration: tokens committed by each pass.
+    iterations: passes per block (row by row: the slowest row's). fixed_tokens: tokens that were
+    already right while an earlier token of their block was still wrong, and did not change
+    afterwards (the paper's "fixed tokens"), summed over blocks and rows. accepted_per_iteration:
+    tokens committed by each pass (row by row: by the row that committed fewest). tokens_fed: rows x
+    window tokens over all passes (what the passes cost in compute). per_row: the batch was decoded
+    row by row (``rows``); else ``joint_reason`` says why not. widths: with ``horizon="auto"``, the
+    window each pass fed.
     """
 
     horizon: int
@@ -32,6 +36,10 @@ class JacobiStats:
     wall_time_s: float = 0.0
     prefill_time_s: float = 0.0
     fell_back_to_autoregressive: bool = False
+    tokens_fed: int = 0
+    per_row: bool = False
+    joint_reason: str | None = None
+    widths: list[int] = field(default_factory=list)
 
     @property
     def blocks(self) -> int:

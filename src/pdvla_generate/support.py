@@ -9,8 +9,10 @@ way the Jacobi result does not fit; each entry says why.
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import warnings
+from collections.abc import Iterator
 from typing import Any
 
 import torch
@@ -28,11 +30,28 @@ __all__ = [
     "is_causal",
     "no_cache_message",
     "supported_horizon",
+    "window_errors",
 ]
 
 
 class UnsupportedModelError(ValueError):
     """A model whose forward or cache cannot verify a window of guesses the way Jacobi decoding needs."""
+
+
+@contextlib.contextmanager
+def window_errors(model: Any, tokens: int) -> Iterator[None]:
+    """A failure of the model's own code on a multi-token window becomes one clear error."""
+    try:
+        yield
+    except (RuntimeError, IndexError) as err:
+        if tokens == 1:
+            raise
+        raise UnsupportedModelError(
+            f"decoding='jacobi' failed in a {tokens}-token pass of {type(model).__name__} "
+            f"({getattr(model.config, 'model_type', '?')}): {type(err).__name__}: {err}. Its forward or its "
+            "cache does not take a window of tokens on a warm cache the way Jacobi needs; use "
+            "decoding='autoregressive' (horizon=1 also works, without a speed-up)."
+        ) from err
 
 
 REFUSED = {

@@ -3,6 +3,8 @@
 - ``pdvla bench`` (:mod:`.vla`): the trained VLA on observations replayed from a recorded dataset,
   AR against Jacobi (each horizon and init), prompt-lookup and assisted generation;
 - ``pdvla bench scaling`` (:mod:`.scaling`): the cost of one pass per block size, and a 7B projection;
+- ``pdvla bench batches`` (:mod:`.batches`): AR against Jacobi at batch sizes 1 to 50;
+- ``pdvla bench eval`` (:mod:`.eval_batches`): the closed loop at ``lerobot-eval --eval.batch_size=N``;
 - ``pdvla bench model`` (:mod:`.generic`): any causal LM folder or tiny built-in model on synthetic prompts.
 """
 
@@ -20,6 +22,8 @@ SUBCOMMANDS = {
     "model": "any local causal LM folder, or a tiny built-in one, on synthetic prompts",
     "pi0_fast": "LeRobot's pi0_fast, AR against Jacobi (needs .venv-sim)",
     "overhead": "the host cost of one pass: Jacobi at horizon 1 against AR, eager and compiled",
+    "batches": "AR against Jacobi (joint, row by row, horizon=auto) at batch sizes 1..50 on replayed observations",
+    "eval": "the closed loop at lerobot-eval --eval.batch_size=N (eval_policy): AR against Jacobi (needs .venv-sim)",
     "gpu": "the one-shot accelerator benchmark (benchmarks/gpu.sh): four decoders per dtype, 7B pass cost",
 }
 
@@ -46,6 +50,10 @@ def main(argv: Sequence[str] | None = None) -> object:
         from .pi0_fast import main as run
     elif command == "overhead":
         from .overhead import main as run
+    elif command == "batches":
+        from .batches import main as run
+    elif command == "eval":
+        from .eval_batches import main as run
     elif command == "gpu":
         from .gpu import main as run
     else:

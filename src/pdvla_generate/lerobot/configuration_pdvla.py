@@ -30,6 +30,10 @@ class PDVLAConfig(PreTrainedConfig):
 
     decoding: "jacobi" (parallel fixed-point decoding, same actions as greedy AR) or "autoregressive".
     horizon: Jacobi block size (None: the whole chunk, ``chunk_size * action_dim + 1`` tokens).
+    horizon_auto: one block per chunk, each pass as wide as the measured pass cost and the learnt
+    commit rate make cheapest per token, down to one token (``horizon="auto"``; for big batches, e.g.
+    ``lerobot-eval --eval.batch_size=N``). per_row: in a batch, each env's chunk commits its own
+    accepted prefix and leaves the forward when done (False: the batch commits what all agree on).
     init: Jacobi's initial guess: "random" action tokens (the paper), "pad", "repeat", or
     "warm_start" (the previous chunk's unexecuted actions, shifted, its last action held for the new
     steps; the first chunk uses "random"), "warm_start_extrapolate" (the new steps continue the
@@ -52,6 +56,8 @@ class PDVLAConfig(PreTrainedConfig):
     n_action_steps: int = 5
     decoding: str = "jacobi"
     horizon: int | None = None
+    horizon_auto: bool = False
+    per_row: bool = True
     init: str = "random"
     refine: str = "none"
     compile: bool = False  # fixed-shape passes on a static cache, one compiled forward (AR: transformers' recipe)
@@ -107,6 +113,8 @@ class PDVLAConfig(PreTrainedConfig):
             raise ValueError(f"pdvla reads one observation per step, got n_obs_steps={self.n_obs_steps}")
         if self.horizon is not None and self.horizon < 1:
             raise ValueError(f"horizon must be >= 1 or None, got {self.horizon}")
+        if self.horizon_auto and self.horizon is not None:
+            raise ValueError(f"horizon_auto picks the window itself: drop horizon={self.horizon} or horizon_auto")
         if self.state_noise < 0:
             raise ValueError(f"state_noise is a standard deviation and must be >= 0, got {self.state_noise}")
 

@@ -74,6 +74,7 @@ class PDVLAPolicy(PreTrainedPolicy):
         self.collate = TrainingCollator(self.vla)
         # torch's global generator: lerobot-train seeds it and restores it on --resume
         self.noisy_collate = TrainingCollator(self.vla, config.state_noise_std(), seed=None)
+        self.call_log: list[dict[str, Any]] | None = None  # set to [] to keep every call's stats and token ids
         self.reset()
 
     # ---------------------------------------------------------------- LeRobot interface
@@ -148,7 +149,8 @@ class PDVLAPolicy(PreTrainedPolicy):
             [s.instruction for s in samples],
             None if samples[0].state is None else np.stack([s.state for s in samples]),
             decoding=self.config.decoding,
-            horizon=self.config.horizon,
+            horizon="auto" if self.config.horizon_auto else self.config.horizon,
+            per_row=self.config.per_row,
             init=init,
             warm_start=self._warm_start(),
             seed=self.config.seed,
@@ -161,6 +163,8 @@ class PDVLAPolicy(PreTrainedPolicy):
                 pool.observe(row.tolist())
         self._previous = actions
         self.decode_log.append({k: v for k, v in stats.items() if not isinstance(v, np.ndarray)})
+        if self.call_log is not None:  # across episodes (decode_log is this episode's), e.g. for benchmarks
+            self.call_log.append(stats)
         device = batch[self.config.camera_keys[0]].device
         return torch.as_tensor(actions, dtype=torch.float32, device=device)
 

@@ -252,6 +252,9 @@ def _counters(jacobi: Any, passes: int) -> dict[str, Any]:
         "iterations": list(jacobi.iterations),
         "fixed_tokens": jacobi.fixed_tokens,
         "accepted_per_iteration": list(jacobi.accepted_per_iteration),
+        "tokens_fed": jacobi.tokens_fed,
+        "per_row": jacobi.per_row,
+        "widths": list(jacobi.widths),
     }
 
 
@@ -380,12 +383,13 @@ class VLAPolicy:
         batch: dict[str, torch.Tensor],
         *,
         decoding: str = "jacobi",
-        horizon: int | None = None,
+        horizon: int | str | None = None,
         init: Any = "random",
         seed: int | None = 0,
         constrained: bool = False,
         refine: Any = None,
         compile: bool = False,
+        per_row: bool = True,
     ) -> tuple[torch.LongTensor, dict[str, Any]]:
         """Generated ids ``[B, <= m * D + 1]`` for a processor batch, with decoding counters and timings.
 
@@ -413,6 +417,7 @@ class VLAPolicy:
             if refine is not None:
                 options["refine"] = refine
             options["compile"] = compile
+            options["per_row"] = per_row
         elif compile:
             options.update(compiled_ar_kwargs(device))
         with torch.no_grad(), _ForwardClock(self.model, once=True) as clock:
@@ -440,7 +445,7 @@ class VLAPolicy:
         states: ArrayLike | None = None,
         *,
         decoding: str = "jacobi",
-        horizon: int | None = None,
+        horizon: int | str | None = None,
         init: Any = "random",
         warm_start: Any = None,
         seed: int | None = 0,
@@ -448,6 +453,7 @@ class VLAPolicy:
         on_malformed: str = "raise",
         refine: Any = None,
         compile: bool = False,
+        per_row: bool = True,
     ) -> tuple[NDArray[np.float64], dict[str, Any]]:
         """Action chunks ``[B, m, D]`` (raw units) for a batch of observations, and decoding stats.
 
@@ -461,6 +467,8 @@ class VLAPolicy:
         grammar mask and lists them in ``stats["fallback_rows"]``. Falling back to plain AR would not
         help: Jacobi's output *is* the AR output, so AR would return the same malformed chunk.
         compile: the compiled static-cache path (Jacobi: ``static``; AR: transformers' own recipe).
+        per_row: in a batch, each row commits its own accepted prefix (``rows``); False commits what
+        every row agrees on. horizon="auto" picks each pass's window from the measured pass cost.
 
         stats: forward passes after the prefill, iterations per block, fixed tokens, token ids, and the
         seconds spent preprocessing, in the prefill, decoding and detokenising; ``tokens_per_s`` counts
@@ -473,6 +481,7 @@ class VLAPolicy:
         prepared = time.perf_counter()
         spec = self._init_spec(init, warm_start, len(images))
         options = {"horizon": horizon, "init": spec, "seed": seed, "refine": refine, "compile": compile}
+        options["per_row"] = per_row
         decode = self._decoder(batch, decoding=decoding, **options)
         ids, stats = decode(list(range(len(images))), constrained)
         detokenize_start = time.perf_counter()

@@ -1,0 +1,309 @@
+"""Per-row progress for batches: each row commits its own accepted prefix.
+
+The joint loop (``fixed_point.solve_blocks``) moves the whole batch by what every unfinished row
+agrees on, so a batch runs at its slowest row in every pass, and feeds every row the whole open
+window. Here each row keeps its own count ``c`` of converged tokens in the block and is fed only
+its own open positions; the pass is as wide as the widest row (narrower rows are padded on the
+right, which a causal model never looks at). Rows that are done (their final block converged, or
+their EOS committed) leave the batch, so a pass costs what the unfinished rows need.
+
+The cache stays one tensor per layer with one write offset for all rows. After a pass every row
+keeps the slots of its accepted tokens; the slots of a row's rejected guesses, up to the longest
+accepted run of the pass, stay in the cache as holes that the 2-D attention mask hides, and each
+row gets explicit position ids that skip them. That is how left padding already works, so the
+model sees the same keys at the same positions as in greedy decoding. It needs models whose
+positions come from ``position_ids`` (rotary or learned absolute embeddings) and caches without
+sliding windows or recurrent state; :func:`per_row_reason` says why a model decodes jointly.
+"""
+
+from __future__ import annotations
+
+import inspect
+from typing import Any
+
+import torch
+from transformers.generation.logits_process import LogitsProcessorList
+
+from .cache import rollback
+from .compat import window_inputs
+from .fixed_point import Output, accepted_length, process_window
+from .guesses import InitialGuess, Refiner
+from .stats import JacobiStats, count_fixed
+from .support import window_errors
+from .width import WidthPolicy
+
+__all__ = ["RowForward", "per_row_reason", "solve_rows"]
+
+# what a window may carry besides the tokens; anything else per row (token types, cross-attention
+# states, 3-D positions) would have to follow the rows and their holes, so such models decode jointly
+_WINDOW_INPUTS = {
+    "input_ids",
+    "attention_mask",
+    "position_ids",
+    "cache_position",
+    "cache",
+    "past_key_values",
+    "use_cache",
+    "logits_to_keep",
+    "return_dict",
+    "output_attentions",
+    "output_hidden_states",
+    "next_sequence_length",
+    "is_first_iteration",
+}
+
+
+def per_row_reason(model: Any, model_kwargs: dict, key: str, batch: int, past: int) -> str | None:
+    """Why this call cannot decode row by row (None when it can)."""
+    cache = model_kwargs.get(key)
+    layers = list(getattr(cache, "layers", []) or [])
+    if batch < 2:
+        return "one row"
+    if getattr(model.config, "is_encoder_decoder", False):
+        return "an encoder-decoder model"
+    if not layers or not hasattr(cache, "batch_select_indices") or "Static" in type(cache).__name__:
+        return f"a {type(cache).__name__} (rows need a dynamic cache whose rows can be dropped)"
+    for layer in layers:
+        if getattr(layer, "sliding_window", None) is not None or "Sliding" in type(layer).__name__:
+            return "sliding-window attention (holes in the cache would shift the window)"
+        if hasattr(layer, "conv_states") or hasattr(layer, "recurrent_states"):
+            return "recurrent state (it cannot skip the holes)"
+    if "position_ids" not in inspect.signature(type(model).forward).parameters:
+        return f"{type(model).__name__}.forward takes no position_ids (positions would count the holes)"
+    if any(hasattr(m, "get_rope_index") for m in (model, getattr(model, "model", None)) if m is not None):
+        return "multimodal rotary positions (get_rope_index)"
+    for name in ("token_type_ids", "mm_token_type_ids"):
+        if model_kwargs.get(name) is not None:
+            return f"per-token {name}"
+    if (pos := model_kwargs.get("position_ids")) is not None and pos.dim() != 2:
+        return "position ids that are not one per token"
+    sequence = torch.zeros(batch, past + 1, dtype=torch.long, device=model.device)
+    probe = window_inputs(model, sequence, 1, past, model_kwargs)  # builds inputs, runs nothing
+    extra = sorted(k for k, v in probe.items() if v is not None and k not in _WINDOW_INPUTS)
+    if extra:
+        return f"step inputs {extra} that would have to follow the rows"
+    return None
+
+
+class RowForward:
+    """The model's forward over ragged rows on a cache with holes (see the module docstring).
+
+    ``rows`` lists which rows of the call's batch the cache holds, in order; ``mask`` says which
+    cache slots each of them may attend to and ``next_position`` is the position id of its next token.
+    """
+
+    def __init__(self, model: Any, key: str, model_kwargs: dict, past: int) -> None:
+        self.model = model
+        self.key = key
+        kwargs = dict(model_kwargs)
+        mask = kwargs.pop("attention_mask", None)
+        batch = _batch_of(kwargs[key], mask)
+        device = model.device
+        self.mask = (torch.ones(batch, past, device=device) if mask is None else mask[:, :past].to(device)).long()
+        positions = kwargs.pop("position_ids", None)
+        if positions is not None:
+            self.next_position = positions[:, -1].to(device).long() + 1
+        else:
+            self.next_position = self.mask.sum(-1)  # generate's cumsum(mask) - 1, one past the last real token
+        self.kwargs = kwargs
+        self.slots = past
+        self.rows = torch.arange(batch, device=device)
+
+    @property
+    def cache(self) -> Any:
+        return self.kwargs[self.key]
+
+    def run(self, tokens: torch.LongTensor) -> torch.Tensor:
+        """Logits ``[b, W, vocab]`` for ``tokens[b, j]`` at position ``next_position[b] + j``."""
+        width = tokens.shape[1]
+        sequence = torch.cat([tokens.new_zeros(tokens.shape[0], self.slots), tokens], dim=1)
+        kwargs = {**self.kwargs, "attention_mask": self.mask}
+        inputs = window_inputs(self.model, sequence, width, self.slots, kwargs)
+        inputs["position_ids"] = self.next_position[:, None] + torch.arange(width, device=tokens.device)
+        with window_errors(self.model, width):
+            logits = self.model(**inputs, return_dict=True).logits[:, -width:]
+        self.slots += width
+        return logits
+
+    def keep(self, accepted: torch.LongTensor, fed: int) -> None:
+        """Keep each row's first ``accepted[b]`` slots of the last pass (``fed`` wide); the rest become holes."""
+        longest = int(accepted.max())
+        self.kwargs[self.key] = rollback(self.cache, self.slots, self.slots - fed + longest)
+        self.slots += longest - fed
+        kept = torch.arange(longest, device=accepted.device)[None, :] < accepted[:, None]
+        self.mask = torch.cat([self.mask, kept.long()], dim=1)
+        self.next_position = self.next_position + accepted
+
+    def select(self, keep: torch.Tensor) -> None:
+        """Drop the rows not in ``keep`` (a bool mask over the rows held) from the cache and the batch."""
+        if bool(keep.all()):
+            return
+        index = keep.nonzero().view(-1)
+        self.cache.batch_select_indices(index)
+        self.mask = self.mask[index]
+        self.next_position = self.next_position[index]
+        self.rows = self.rows[index]
+
+    def run_and_forget(self, width: int) -> None:
+        """One pass of ``width`` filler tokens per row, then rolled back (to time a pass; changes nothing)."""
+        tokens = torch.zeros(len(self.rows), width, dtype=torch.long, device=self.mask.device)
+        self.run(tokens)
+        self.keep(torch.zeros(len(self.rows), dtype=torch.long, device=self.mask.device), width)
+        if self.mask.device.type == "cuda":
+            torch.cuda.synchronize(self.mask.device)
+
+
+def _batch_of(cache: Any, mask: torch.Tensor | None) -> int:
+    if mask is not None:
+        return int(mask.shape[0])
+    layer = cache.layers[0]
+    return int(layer.keys.shape[0])
+
+
+def solve_rows(
+    out: Output,
+    model: RowForward,
+    *,
+    horizon: int,
+    guess: InitialGuess,
+    logits_processor: LogitsProcessorList,
+    stats: JacobiStats,
+    refine: Refiner | None = None,
+    width: WidthPolicy | None = None,
+) -> None:
+    """Decode until ``out`` stops or is full, each row at its own pace, block after block.
+
+    Blocks start at the same generated index for every row, so the stopping criteria and the
+    guesses act as in the joint loop; inside a block row ``b`` has converged ``done[b]`` tokens and
+    is fed the token before its first open one plus its open guesses (at most ``width``'s choice).
+    A row leaves the batch once it committed its EOS, or converged the last block; a row that
+    converged an earlier block waits (fed nothing it keeps) until the block is committed to ``out``.
+    """
+    device = out.ids.device
+    while out.remaining > 0 and bool(out.unfinished.any()):
+        model.select(out.unfinished[model.rows])
+        n = min(horizon, out.remaining)
+        state = _Block(out, model.rows, guess(out.ids, out.prompt_length, n).to(device), final=n == out.remaining)
+        while state.step(model, logits_processor, stats, width):
+            if refine is not None:
+                state.refine(refine, out)
+        stats.iterations.append(state.passes)
+        stats.forward_passes += state.passes
+        state.commit(out, stats)
+    stats.new_tokens = out.new_tokens
+
+
+class _Block:
+    """One block's progress per row: the guesses, how many tokens each row converged, who is still fed."""
+
+    def __init__(self, out: Output, rows: torch.LongTensor, guesses: torch.LongTensor, final: bool) -> None:
+        self.n = guesses.shape[1]
+        self.final = final
+        self.rows = rows  # rows of the call held at the start of the block
+        self.committed = out.ids  # the whole batch's ids up to the block
+        self.prefix = out.ids[rows]
+        self.pad = out.pad_id
+        self.block = guesses[rows]
+        self.done = torch.zeros(len(rows), dtype=torch.long, device=rows.device)
+        self.ended = torch.zeros(len(rows), dtype=torch.bool, device=rows.device)
+        self.held = torch.ones(len(rows), dtype=torch.bool, device=rows.device)  # still in the model's batch
+        self.last_change = torch.zeros_like(self.block)
+        self.eos = out.eos_ids
+        self.passes = 0
+
+    def open(self) -> torch.LongTensor:
+        return (self.n - self.done) * (~self.ended).long()
+
+    def step(self, model: RowForward, processors: LogitsProcessorList, stats: JacobiStats, width: Any) -> bool:
+        """One pass over the rows still open; False once none is."""
+        open_ = self.open()
+        leaving = self.ended | ((open_ == 0) & self.final)
+        model.select(~leaving[self.held])
+        self.held &= ~leaving
+        if not bool((open_ > 0).any()):
+            return False
+        live = self.held.nonzero().view(-1)
+        fed = open_[live] if width is None else width.cap(open_[live], self.passes)
+        wide = int(fed.max())
+        done = self.done[live]
+        block = self.block[live]
+        steps = torch.arange(wide, device=block.device)[None, :]
+        index = done[:, None] + steps  # block position each fed token predicts
+        before = torch.cat([self.prefix[live, -1:], block], dim=1)  # before[:, j]: the token ahead of position j
+        tokens = before.gather(1, index.clamp(max=self.n))
+        raw = model.run(tokens).to(dtype=torch.float32)
+        self.passes += 1
+        stats.tokens_fed += tokens.numel()
+        scores = raw
+        if len(processors):
+            scores = _scores(processors, self.committed, self._full(self.block, self.pad), self.rows[live], raw, done)
+        new = scores.argmax(-1)
+        accept = torch.minimum(accepted_length(tokens[:, 1:], new[:, :-1]), fed)
+        if width is not None:
+            width.observe(self.passes, fed, accept)
+        model.keep(accept, wide)
+        target = torch.where(steps < fed[:, None], index, self.n)  # what is not fed lands in a scratch column
+        padded = torch.cat([block, block[:, :1]], dim=1)
+        changed = padded.gather(1, target) != new
+        self.block[live] = padded.scatter(1, target, new)[:, : self.n]
+        history = torch.cat([self.last_change[live], self.last_change[live, :1]], dim=1)
+        marks = torch.where(changed, self.passes, history.gather(1, target))
+        self.last_change[live] = history.scatter(1, target, marks)[:, : self.n]
+        if self.eos is not None:
+            self.ended[live] |= (torch.isin(new, self.eos) & (steps < accept[:, None])).any(-1)
+        self.done[live] = done + accept
+        stats.accepted_per_iteration.append(int(accept.min()))
+        return bool((self.open() > 0).any())
+
+    def refine(self, refine: Refiner, out: Output) -> None:
+        """New guesses for the open positions from the prefix every row converged; converged tokens stay.
+
+        The refiner sees the whole batch, as in the joint loop (finished rows: their padding).
+        """
+        start = int(self.done.min())
+        block = self._full(self.block, self.pad)
+        unsettled = self._full(self.last_change == self.passes, False)
+        sequence = torch.cat([out.ids, block[:, :start]], dim=1)
+        proposed = refine(sequence, out.prompt_length, block[:, start:], unsettled[:, start:])
+        proposed = torch.cat([self.block[:, :start], proposed.to(self.block.device)[self.rows]], dim=1)
+        open_ = torch.arange(self.n, device=self.block.device)[None, :] >= self.done[:, None]
+        self.block = torch.where(open_, proposed, self.block)
+
+    def _full(self, values: torch.Tensor, fill: Any) -> torch.Tensor:
+        """``values`` of the rows held at the block's start, spread over the call's batch."""
+        full = torch.full((self.committed.shape[0], self.n), fill, dtype=values.dtype, device=values.device)
+        full[self.rows] = values
+        return full
+
+    def commit(self, out: Output, stats: JacobiStats) -> None:
+        """Append the block (rows finished before it: padding) to ``out``, as AR would token by token."""
+        emitted, running_at = out.commit_block(out.mask_finished(self._full(self.block, 0)))
+        changes = self._full(self.last_change, 0)
+        stats.fixed_tokens += count_fixed(changes[:, :emitted], running_at)
+
+
+def _scores(
+    processors: LogitsProcessorList,
+    committed: torch.LongTensor,
+    block: torch.LongTensor,
+    live: torch.LongTensor,
+    raw: torch.Tensor,
+    done: torch.LongTensor,
+) -> torch.Tensor:
+    """Processed scores for the live rows' fed positions: the processors see the prefix AR would have there.
+
+    Rows start at different block positions, so the scores are laid out by block position from the
+    lowest open one and processed as one window over the whole batch (processors may hold per-row
+    state), then read back per row. ``committed`` and ``block`` cover the batch, ``live`` picks rows.
+    """
+    n = block.shape[1]
+    start = int(done.min())
+    wide, vocab = raw.shape[1], raw.shape[-1]
+    span = min(n, int(done.max()) + wide) - start
+    offset = torch.arange(span, device=raw.device)[None, :] + start - done[:, None]  # row's output at each position
+    aligned = raw.new_zeros(block.shape[0], span, vocab)
+    aligned[live] = raw.gather(1, offset.clamp(0, wide - 1)[..., None].expand(-1, -1, vocab))
+    window = torch.cat([committed, block], dim=1)
+    processed = process_window(processors, window, aligned, committed.shape[1] + start)[live]
+    back = (done[:, None] - start + torch.arange(wide, device=raw.device)[None, :]).clamp(max=span - 1)
+    return processed.gather(1, back[..., None].expand(-1, -1, vocab))
