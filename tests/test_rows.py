@@ -15,6 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_multitoken import _batch_with_staggered_eos
 
+import pdvla_generate as pg
 from pdvla_generate import width as width_module
 from pdvla_generate.rows import RowForward
 from pdvla_generate.tiny import EOS_TOKEN_ID
@@ -105,6 +106,32 @@ def test_holes_are_masked_and_skipped_by_the_positions(monkeypatch):
     assert not same(ar, m.generate(**kwargs, **run))
 
 
+@pytest.mark.parametrize("arch", ["llama", "gpt2", "llava"])
+def test_squeezing_the_holes_out_keeps_the_output(arch, monkeypatch):
+    """Compaction after every pass (the cache then holds no hole); a compaction that loses the slot order fails."""
+    m = model(arch)
+    kwargs = inputs(m, seed=11, batch_size=3, prompt_len=9, padding=True)
+    ar, _, run = near_answer(m, kwargs, 30, 30, WRONG)
+    compact = RowForward.compact
+    sizes = []
+
+    def always(self, waste=0.25):
+        compact(self, waste=0.0)
+        sizes.append((self.slots, int(self.mask.sum(-1).max())))
+
+    monkeypatch.setattr(RowForward, "compact", always)
+    assert same(ar, m.generate(**kwargs, **run))
+    assert sizes and all(slots == longest for slots, longest in sizes)
+
+    def shuffled(self, waste=0.25):
+        always(self)
+        for layer in self.cache.layers:  # the kept slots in the wrong order: positions and keys no longer agree
+            layer.keys, layer.values = layer.keys.flip(2), layer.values.flip(2)
+
+    monkeypatch.setattr(RowForward, "compact", shuffled)
+    assert not same(ar, m.generate(**kwargs, **run))
+
+
 @pytest.mark.parametrize("arch", ["llama", "llava"])
 def test_processors_see_each_rows_own_prefix(arch):
     m = model(arch)
@@ -183,6 +210,7 @@ def test_width_policy_explores_then_picks_the_cheapest_per_token():
     rates = CommitRates()
     policy = WidthPolicy(PassCost([1, 64], [1.0, 64.0]), rates, widths)
     assert policy.cap(torch.tensor([21, 21]), 0).tolist() == [21, 21], "an untried width is tried first"
+    assert rates.seen(1) == float("inf"), "one token per pass commits one: it needs no trial"
     _tried(rates, widths, 0.5)
     steep = WidthPolicy(PassCost([1, 64], [1.0, 64.0]), rates, widths)  # a pass costs its tokens
     assert steep.cap(torch.tensor([21, 21]), 0).tolist() == [1, 1]
@@ -206,11 +234,12 @@ def test_auto_horizon_is_exact(arch, cost, monkeypatch):
     kwargs = inputs(m, seed=13, batch_size=3, prompt_len=9, padding=True)
     ar, jac, _ = near_answer(m, kwargs, 30, "auto", WRONG)
     width_module._POLICIES.pop(m, None)
-    assert same(ar, jac) and jac.jacobi.per_row
+    assert same(ar, jac)
     widths = jac.jacobi.widths
     assert len(widths) == jac.jacobi.forward_passes
-    if cost == "steep":
-        assert set(widths) == {1}, "one token per pass when a pass costs its tokens"
+    assert jac.jacobi.per_row == (cost != "steep")
+    if cost == "steep":  # the plain one-token loop: AR's cost
+        assert set(widths) == {1} and "one token per pass" in jac.jacobi.joint_reason
         assert jac.jacobi.forward_passes == jac.sequences.shape[1] - kwargs["input_ids"].shape[1] - 1
     if cost == "flat":
         assert widths[0] == 29, "the whole open block when a pass costs the same at any width"
@@ -229,3 +258,29 @@ def test_auto_horizon_one_row_and_unsupported_models():
     assert same(ar, jac) and not jac.jacobi.per_row and jac.jacobi.widths == []
     with pytest.raises(ValueError, match="'auto'"):
         m.generate(**inputs(m), max_new_tokens=4, decoding="jacobi", horizon="fast")
+
+
+def test_auto_hands_a_one_token_batch_to_transformers_greedy_loop(monkeypatch):
+    """Once auto knows one token per pass is cheapest for a batch size, the next call is generate's own loop."""
+    import pdvla_generate.fixed_point as fixed_point
+    import pdvla_generate.rows as rows
+
+    m = model("qwen2")
+    rates = CommitRates()
+    _tried(rates, [*candidate_widths(20), 19], 0.5)
+    width_module._POLICIES[m] = {"rates": rates, "costs": {}}
+    monkeypatch.setattr(PassCost, "measure", classmethod(lambda cls, *a, **k: PassCost([1, 1000], [1.0, 1000.0])))
+    kwargs = inputs(m, seed=14, batch_size=3, padding=True)
+    options = dict(max_new_tokens=20, **TOKENS, decoding="jacobi", horizon="auto")
+    first = m.generate(**kwargs, **options)  # measures the pass cost, then decodes one token per pass itself
+    assert "one token per pass" in first.jacobi.joint_reason and "greedy" not in first.jacobi.joint_reason
+    loops = []
+    monkeypatch.setattr(fixed_point, "solve_blocks", lambda *a, **k: loops.append("joint"))
+    monkeypatch.setattr(rows, "solve_rows", lambda *a, **k: loops.append("rows"))
+    second = m.generate(**kwargs, **options)
+    width_module._POLICIES.pop(m, None)
+    assert "greedy loop" in second.jacobi.joint_reason and loops == []
+    ar = m.generate(**kwargs, max_new_tokens=20, **TOKENS)
+    assert same(ar, first) and same(ar, second)
+    assert second.jacobi.forward_passes == second.sequences.shape[1] - kwargs["input_ids"].shape[1] - 1
+    assert pg.last_stats(m) is second.jacobi

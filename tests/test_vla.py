@@ -496,3 +496,23 @@ def test_main_trains_from_an_npz(tmp_path: Path) -> None:
                  "--config", str(tmp_path / "config.json")]) == 0  # fmt: skip
     policy = VLAPolicy.from_pretrained(tmp_path / "out" / "final")
     assert policy.config.chunk_size == M and policy.config.state_dim == 2
+
+
+@pytest.mark.parametrize("constrained", [False, True])
+def test_batch_row_by_row_and_auto_equal_ar(trained, constrained: bool) -> None:
+    """A trained policy commits several tokens per pass, at a different pace per row: every batch decoder is AR."""
+    result, data = trained
+    policy = result.policy
+    samples = [data[i] for i in range(6)]
+    texts = [s.instruction for s in samples]
+    texts[2] = "push"  # left padding
+    args = ([s.images for s in samples], texts, np.stack([s.state for s in samples]))
+    batch = policy.processor(*args)
+    ar, _ = policy.generate_tokens(batch, decoding="autoregressive", constrained=constrained)
+    passes = {}
+    for options in ({}, {"per_row": False}, {"horizon": "auto"}, {"horizon": D}):
+        ids, stats = policy.generate_tokens(batch, constrained=constrained, **options)
+        assert torch.equal(ids, ar), options
+        assert stats["per_row"] == options.get("per_row", True), options
+        passes[str(options)] = stats["forward_passes"]
+    assert passes["{}"] < ar.shape[1] - 1, "the trained policy must commit several tokens in some pass"

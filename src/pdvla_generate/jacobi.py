@@ -35,7 +35,7 @@ from .static import (
 )
 from .stats import JacobiDecoderOnlyOutput, JacobiStats, remember
 from .support import check_support, fall_back, no_cache_message, supported_horizon, window_errors
-from .width import PassCost, WidthPolicy, width_policy
+from .width import PassCost, WidthPolicy, known_policy, width_policy
 
 __all__ = [
     "jacobi_generate",
@@ -199,6 +199,10 @@ def jacobi_generate(
     auto = horizon == AUTO
     horizon = check_horizon(horizon, out.remaining)
     stats = JacobiStats(horizon=horizon)
+    if auto and not generation_config.do_sample and compile is False and _greedy_is_cheapest(model, input_ids, horizon):
+        return greedy_loop(
+            model, input_ids, logits_processor, stopping_criteria, generation_config, model_kwargs, stats
+        )
     stats.horizon = supported_horizon(model, horizon, stats, family_reason)
 
     compiled = compile_options(compile, input_ids.device)
@@ -234,9 +238,13 @@ def jacobi_generate(
             blocks.warm_up(out.ids, past)
         cache = blocks.cache
         width = auto_width(model, blocks, stats.horizon) if auto and stats.per_row else None
+        one_token = width is not None and width.best(len(blocks.rows), min(stats.horizon, out.remaining)) == 1
+        if one_token:  # cheapest here: the plain one-token loop, which costs what AR's costs
+            blocks, width, stats.horizon, stats.per_row = _ForwardBlocks(model, key, model_kwargs), None, 1, False
+            stats.joint_reason = 'horizon="auto" chose one token per pass'
         decode_blocks(out, blocks, options, stats, vocab_size, generation_config, logits_processor, past, cache, width)
-        if width is not None:
-            stats.widths = width.chosen
+        if width is not None or one_token:
+            stats.widths = width.chosen if width is not None else [1] * stats.forward_passes
     return finish(model, out, None if stats.per_row else blocks.cache, key, stats, start, generation_config)
 
 
@@ -261,11 +269,48 @@ def joint_reason(
     return None if reason == "one row" and auto else reason
 
 
+def _width_key(model: Any, rows: int) -> tuple:
+    return rows, str(model.device), str(next(model.parameters()).dtype)
+
+
 def auto_width(model: Any, blocks: RowForward, horizon: int) -> WidthPolicy:
     """``horizon="auto"``'s policy, its pass cost measured on this cache the first time this batch size is seen."""
     rows = len(blocks.rows)
-    key = (rows, str(blocks.mask.device), str(next(model.parameters()).dtype))
-    return width_policy(model, key, horizon, lambda widths: PassCost.measure(blocks.run_and_forget, rows, widths))
+    measure = lambda widths: PassCost.measure(blocks.run_and_forget, rows, widths)  # noqa: E731
+    return width_policy(model, _width_key(model, rows), horizon, measure)
+
+
+def _greedy_is_cheapest(model: Any, input_ids: torch.LongTensor, horizon: int) -> bool:
+    """Whether ``horizon="auto"`` already knows that one token per pass is cheapest for this batch size."""
+    policy = known_policy(model, _width_key(model, input_ids.shape[0]), horizon)
+    return policy is not None and policy.best(input_ids.shape[0], max(1, horizon - 1)) == 1
+
+
+def greedy_loop(
+    model: Any,
+    input_ids: torch.LongTensor,
+    logits_processor: LogitsProcessorList | None,
+    stopping_criteria: StoppingCriteriaList | None,
+    generation_config: Any,
+    model_kwargs: dict,
+    stats: JacobiStats,
+) -> JacobiDecoderOnlyOutput | torch.LongTensor:
+    """transformers' own greedy loop, for a call where one token per pass is cheapest (it costs what AR costs)."""
+    start = time.perf_counter()
+    processors = logits_processor if logits_processor is not None else LogitsProcessorList()
+    criteria = stopping_criteria if stopping_criteria is not None else StoppingCriteriaList()
+    result = model._sample(input_ids, processors, criteria, generation_config, **model_kwargs)
+    sequences = result if isinstance(result, torch.Tensor) else result.sequences
+    new = sequences.shape[1] - input_ids.shape[1]
+    stats.horizon, stats.new_tokens, stats.forward_passes = 1, new, max(0, new - 1)
+    stats.widths = [1] * stats.forward_passes
+    stats.joint_reason = 'horizon="auto" chose one token per pass: transformers\' own greedy loop'
+    stats.wall_time_s = time.perf_counter() - start
+    remember(model, stats)
+    if isinstance(result, torch.Tensor):
+        return result
+    fields_ = {name: getattr(result, name) for name in result.__dataclass_fields__ if hasattr(result, name)}
+    return JacobiDecoderOnlyOutput(**fields_, jacobi=stats)
 
 
 def decode_blocks(

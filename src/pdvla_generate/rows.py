@@ -133,6 +133,25 @@ class RowForward:
         kept = torch.arange(longest, device=accepted.device)[None, :] < accepted[:, None]
         self.mask = torch.cat([self.mask, kept.long()], dim=1)
         self.next_position = self.next_position + accepted
+        self.compact()
+
+    def compact(self, waste: float = 0.25) -> None:
+        """Squeeze the holes out once they are more than ``waste`` of the cache (attention reads them all).
+
+        Each row's kept slots move, in order, to the right end; the rows that hold fewer are left-padded,
+        as generate pads prompts. Keys keep their rotary positions, so nothing else changes.
+        """
+        longest = int(self.mask.sum(-1).max())
+        if self.slots - longest <= waste * self.slots:
+            return
+        order = torch.sort(self.mask, dim=1, stable=True)  # holes first, kept slots after, in their order
+        index = order.indices[:, self.slots - longest :]
+        for layer in self.cache.layers:
+            gather = index[:, None, :, None].expand(-1, layer.keys.shape[1], -1, layer.keys.shape[-1])
+            layer.keys = layer.keys.gather(2, gather)
+            layer.values = layer.values.gather(2, gather)
+        self.mask = order.values[:, self.slots - longest :].contiguous()
+        self.slots = longest
 
     def select(self, keep: torch.Tensor) -> None:
         """Drop the rows not in ``keep`` (a bool mask over the rows held) from the cache and the batch."""

@@ -22,7 +22,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["CommitRates", "PassCost", "WidthPolicy", "candidate_widths", "width_policy"]
+__all__ = ["CommitRates", "PassCost", "WidthPolicy", "candidate_widths", "known_policy", "width_policy"]
 
 _POLICIES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
@@ -91,7 +91,8 @@ class CommitRates:
         return (self.committed.get(width, 0.0) + prior_tokens) / (self.fed_rows.get(width, 0.0) + prior_rows)
 
     def seen(self, width: int) -> float:
-        return self.fed_rows.get(width, 0.0)
+        """Row-passes observed at ``width`` (one token per pass always commits one: nothing to learn)."""
+        return float("inf") if width == 1 else self.fed_rows.get(width, 0.0)
 
     def observe(self, width: int, fed: torch.LongTensor, accepted: torch.LongTensor) -> None:
         """A pass capped at ``width`` fed ``fed[b]`` tokens to row b, which committed ``accepted[b]``."""
@@ -105,14 +106,19 @@ class WidthPolicy:
 
     The width is chosen at a block's first pass and kept for the block: the one of least expected
     seconds per committed token, ``cost(rows * w) / (rows * rate(w))``, after each candidate has been
-    tried on ``explore`` row-passes (exploring costs speed, never exactness).
+    tried on ``explore`` row-passes (exploring costs speed, never exactness). A window wider than one
+    token must beat one token per pass by ``margin``: the measured cost is the forward alone, and a
+    multi-token pass also pays the loop's bookkeeping, which one token per pass (the AR loop) does not.
     """
 
-    def __init__(self, cost: PassCost, rates: CommitRates, widths: Sequence[int], explore: int = 8) -> None:
+    def __init__(
+        self, cost: PassCost, rates: CommitRates, widths: Sequence[int], explore: int = 8, margin: float = 0.05
+    ) -> None:
         self.cost = cost
         self.rates = rates
         self.widths = list(widths)
         self.explore = explore
+        self.margin = margin
         self.chosen: list[int] = []
         self.current = self.widths[-1]
 
@@ -121,7 +127,11 @@ class WidthPolicy:
         untried = [w for w in candidates if self.rates.seen(w) < self.explore]
         if untried:
             return untried[0]
-        return min(candidates, key=lambda w: self.cost(rows * w) / (rows * self.rates.rate(w)))
+
+        def per_token(w: int) -> float:
+            return self.cost(rows * w) / (rows * self.rates.rate(w)) * (1.0 if w == 1 else 1.0 + self.margin)
+
+        return min(candidates, key=per_token)
 
     def cap(self, open_: torch.LongTensor, pass_index: int) -> torch.LongTensor:
         """Tokens to feed each row this pass: its open positions, at most the block's width."""
@@ -132,6 +142,13 @@ class WidthPolicy:
 
     def observe(self, pass_index: int, fed: torch.LongTensor, accepted: torch.LongTensor) -> None:
         self.rates.observe(self.current, fed, accepted)
+
+
+def known_policy(model: Any, key: Any, horizon: int) -> WidthPolicy | None:
+    """The model's policy for ``key`` if its pass cost was measured already (None: not yet)."""
+    kept = _POLICIES.get(model)
+    cost = None if kept is None else kept["costs"].get((key, horizon))
+    return None if cost is None else WidthPolicy(cost, kept["rates"], candidate_widths(horizon))
 
 
 def width_policy(model: Any, key: Any, horizon: int, measure: Callable[[Sequence[int]], PassCost]) -> WidthPolicy:

@@ -3,12 +3,12 @@
 Each batch size gets a vector of N MuJoCo envs built by LeRobot's ``make_env`` and is scored by
 ``lerobot.scripts.lerobot_eval.eval_policy``, the loop ``lerobot-eval`` runs, with the processors
 ``lerobot-eval`` builds. Every setting (AR, Jacobi committing jointly, Jacobi row by row, Jacobi
-``horizon="auto"``) runs the same seeds, in rotated order, ``--repeats`` times ("auto" first runs one
-untimed evaluation on other seeds per batch size, where it measures its pass cost and tries each width). A setting's actions
-are the AR actions when every chunk's tokens, call by call and env by env, equal AR's (same seeds
-and the same actions give the same episodes). The time per setting is the policy's own compute per
-call (``predict_action_chunks``: prefill + decoding + detokenising, summed over the calls) and the
-wall time of the whole evaluation (envs and rendering included).
+``horizon="auto"``) runs the same seeds, in rotated order, ``--repeats`` times; "auto" first runs
+one untimed evaluation on other seeds per batch size, where it measures its pass cost and tries
+each width. A setting's actions are the AR actions when every chunk's tokens, call by call and env
+by env, equal AR's (same seeds and the same actions give the same episodes). The time per setting
+is the policy's own compute (``predict_action_chunks``: prefill + decoding + detokenising, summed
+over the calls) and the wall time of the whole evaluation (envs and rendering included).
 """
 
 from __future__ import annotations
