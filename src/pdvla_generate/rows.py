@@ -234,11 +234,16 @@ class _Block:
         return (self.n - self.done) * (~self.ended).long()
 
     def step(self, model: RowForward, processors: LogitsProcessorList, stats: JacobiStats, width: Any) -> bool:
-        """One pass over the rows still open; False once none is."""
+        """One pass over the rows still open; False once none is.
+
+        Rows that are done leave in groups of at least a quarter of the rows held: dropping rows copies
+        the cache, keeping a done row costs its share of every later pass.
+        """
         open_ = self.open()
-        leaving = self.ended | ((open_ == 0) & self.final)
-        model.select(~leaving[self.held])
-        self.held &= ~leaving
+        leaving = (self.ended | ((open_ == 0) & self.final)) & self.held
+        if 4 * int(leaving.sum()) >= int(self.held.sum()) or not bool((open_ > 0).any()):
+            model.select(~leaving[self.held])
+            self.held &= ~leaving
         if not bool((open_ > 0).any()):
             return False
         live = self.held.nonzero().view(-1)

@@ -14,7 +14,6 @@ tried first) and carried from call to call, whatever the batch size, since rows 
 from __future__ import annotations
 
 import bisect
-import statistics
 import time
 import weakref
 from collections.abc import Callable, Sequence
@@ -67,7 +66,7 @@ class PassCost:
                 start = time.perf_counter()
                 run_and_forget(w)
                 times.append(time.perf_counter() - start)
-            seconds.append(statistics.median(times))
+            seconds.append(min(times))
         return cls([rows * w for w in widths], seconds)
 
     def to_dict(self) -> dict[str, list]:
@@ -112,7 +111,7 @@ class WidthPolicy:
     """
 
     def __init__(
-        self, cost: PassCost, rates: CommitRates, widths: Sequence[int], explore: int = 8, margin: float = 0.05
+        self, cost: PassCost, rates: CommitRates, widths: Sequence[int], explore: int = 8, margin: float = 0.1
     ) -> None:
         self.cost = cost
         self.rates = rates
