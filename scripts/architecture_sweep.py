@@ -11,6 +11,12 @@ the one outcome that is a bug of ours), crash (an exception inside this package)
 greedy generate failing on this tiny build (not ours). Writes ``architectures.{json,md}``. A developer tool
 (minutes); the tests pin the families that matter in ``tests/test_architectures.py``.
 
+``--rows`` sweeps per-row progress in a batch instead: three left-padded prompts, guesses equal to the
+greedy answer but for one wrong cell at another position per row (so rows accept different amounts in a
+pass and the cache gets holes), tokens compared (scores and logits would make the batch decode jointly),
+into ``architectures_rows.{json,md}``; the detail says which classes decode row by row and why the others
+decode jointly.
+
 ``--static`` sweeps the fixed-shape static-cache path of ``compile=True`` instead (run without compiling,
 ``compile={"disable": True}``: the shapes, positions, mask and cache rewinding are what can go wrong there,
 not the compiler), into ``architectures_static.{json,md}``; "refused" then includes the families that
@@ -139,6 +145,41 @@ def check(model: Any, jacobi_options: dict[str, Any] | None = None) -> dict[str,
     return outcome
 
 
+def check_rows(model: Any) -> dict[str, Any]:
+    """Per-row progress on a left-padded batch of three, with guesses that make rows accept differently."""
+    generator = torch.Generator().manual_seed(0)
+    ids = torch.randint(10, min(vocab_size(model), 1000), (3, 7), generator=generator)
+    mask = torch.ones_like(ids)
+    mask[1, :2] = mask[2, :4] = 0
+    kwargs = dict(input_ids=ids, attention_mask=mask, max_new_tokens=NEW_TOKENS, do_sample=False,
+                  min_new_tokens=NEW_TOKENS, return_dict_in_generate=True)  # fmt: skip
+    try:
+        ar = model.generate(**kwargs)
+    except Exception as err:  # noqa: BLE001 - the model's own greedy loop; not ours
+        return {"result": "greedy fails", "detail": f"{type(err).__name__}: {str(err)[:160]}"}
+    answer = ar.sequences[:, ids.shape[1] :]
+    guesses = answer.clone()
+    for row, cell in enumerate((2, 5, 3)):
+        if cell < guesses.shape[1]:
+            guesses[row, cell] = (guesses[row, cell] + 1) % min(vocab_size(model), 1000)
+    outcome: dict[str, Any] = {"result": "exact", "passes": {}}
+    for horizon in (1, 4, NEW_TOKENS):
+        try:
+            jac = model.generate(**kwargs, decoding="jacobi", horizon=horizon, init=guesses)
+        except ValueError as err:
+            if "pdvla" in "".join(traceback.format_tb(err.__traceback__)):
+                return {"result": "refused", "detail": str(err)[:200]}
+            return {"result": "crash", "detail": f"ValueError: {str(err)[:160]}"}
+        except Exception as err:  # noqa: BLE001
+            return {"result": "crash", "detail": f"{type(err).__name__}: {str(err)[:160]}"}
+        if not torch.equal(ar.sequences, jac.sequences):
+            return {"result": "MISMATCH", "detail": f"horizon {horizon}, row by row: {jac.jacobi.per_row}"}
+        outcome["passes"][horizon] = jac.jacobi.forward_passes
+        if horizon == NEW_TOKENS:
+            outcome["detail"] = "row by row" if jac.jacobi.per_row else f"jointly: {jac.jacobi.joint_reason}"
+    return outcome
+
+
 def markdown(records: list[dict[str, Any]]) -> str:
     counts: dict[str, int] = {}
     for r in records:
@@ -159,6 +200,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--timeout", type=int, default=90, help="seconds per class")
     p.add_argument("--static", action="store_true", help="the fixed-shape static-cache path of compile=True")
+    p.add_argument("--rows", action="store_true", help="per-row progress in a left-padded batch (tokens)")
     p.add_argument("--tag", default="", help="appended to the file names, e.g. the transformers release")
     args = p.parse_args(argv)
     options = {"compile": {"disable": True}} if args.static else {}
@@ -179,13 +221,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             record.update(result="build failed", detail=f"{type(err).__name__}: {str(err)[:120]}")
         else:
             try:
-                record.update(check(model, options))
+                record.update(check_rows(model) if args.rows else check(model, options))
             except Timeout:
                 record.update(result="timeout", detail=f"over {args.timeout} s")
         finally:
             signal.alarm(0)
         records.append(record)
-    name = ("architectures_static" if args.static else "architectures") + ("_subset" if only else "")
+    name = "architectures" + ("_static" if args.static else "_rows" if args.rows else "") + ("_subset" if only else "")
     name += f"_{args.tag}" if args.tag else ""
     atomic_write_json(args.out / f"{name}.json", {"machine": machine_info(), "runs": records})
     atomic_write_text(args.out / f"{name}.md", markdown(records))

@@ -19,7 +19,7 @@ import pdvla_generate as pg
 from pdvla_generate import width as width_module
 from pdvla_generate.rows import RowForward
 from pdvla_generate.tiny import EOS_TOKEN_ID
-from pdvla_generate.width import CommitRates, PassCost, WidthPolicy, candidate_widths
+from pdvla_generate.width import CallTimes, CommitRates, PassCost, WidthPolicy, candidate_widths
 
 TOKENS = {"do_sample": False, "return_dict_in_generate": True}
 WRONG = [(3, 9), (14,), (5, 6, 20)]  # per row: the rows converge at different passes
@@ -220,6 +220,25 @@ def test_width_policy_explores_then_picks_the_cheapest_per_token():
     assert flat.chosen == [21, 21]
 
 
+def test_width_policy_corrects_its_table_with_timed_calls():
+    widths = candidate_widths(21)
+    rates = CommitRates()
+    _tried(rates, widths, 0.5)
+    times = CallTimes()
+    policy = WidthPolicy(PassCost([1, 8, 64], [1.0, 1.0, 64.0]), rates, widths, times)  # flat to 8 tokens
+    assert policy.best(1, 21) == 8, "untimed: the table's choice"
+    times.observe(8, 3.0, 1)
+    assert policy.best(1, 21) == 1, "then one token per pass, to time the reference"
+    times.observe(1, 2.0, 1)
+    assert policy.best(1, 21) == 1, "timed: one token per pass was cheaper than the table said width 8 was"
+    times.observe(1, 9.0, 1)  # medians of the newest timings: one token per pass is now 5.5 s a token
+    assert policy.best(1, 21) == 8
+    times.observe(16, 0.5, 1)  # a second timed width: the untimed ones are scaled by the median miss
+    assert policy.best(1, 21) == 16
+    with pytest.raises(ValueError):
+        PassCost([], [])
+
+
 @pytest.mark.parametrize("arch", ["llama", "gpt2", "llava"])
 @pytest.mark.parametrize("cost", ["steep", "flat", "measured"])
 def test_auto_horizon_is_exact(arch, cost, monkeypatch):
@@ -230,7 +249,7 @@ def test_auto_horizon_is_exact(arch, cost, monkeypatch):
         monkeypatch.setattr(PassCost, "measure", classmethod(lambda cls, *a, **k: costs[cost]))
         rates = CommitRates()
         _tried(rates, candidate_widths(29), 0.5)
-        width_module._POLICIES[m] = {"rates": rates, "costs": {}}
+        width_module._POLICIES[m] = {"rates": rates, "costs": {}, "times": {}}
     kwargs = inputs(m, seed=13, batch_size=3, prompt_len=9, padding=True)
     ar, jac, _ = near_answer(m, kwargs, 30, "auto", WRONG)
     width_module._POLICIES.pop(m, None)
@@ -268,7 +287,7 @@ def test_auto_hands_a_one_token_batch_to_transformers_greedy_loop(monkeypatch):
     m = model("qwen2")
     rates = CommitRates()
     _tried(rates, [*candidate_widths(20), 19], 0.5)
-    width_module._POLICIES[m] = {"rates": rates, "costs": {}}
+    width_module._POLICIES[m] = {"rates": rates, "costs": {}, "times": {}}
     monkeypatch.setattr(PassCost, "measure", classmethod(lambda cls, *a, **k: PassCost([1, 1000], [1.0, 1000.0])))
     kwargs = inputs(m, seed=14, batch_size=3, padding=True)
     options = dict(max_new_tokens=20, **TOKENS, decoding="jacobi", horizon="auto")

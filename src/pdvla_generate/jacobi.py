@@ -199,10 +199,13 @@ def jacobi_generate(
     auto = horizon == AUTO
     horizon = check_horizon(horizon, out.remaining)
     stats = JacobiStats(horizon=horizon)
-    if auto and not generation_config.do_sample and compile is False and _greedy_is_cheapest(model, input_ids, horizon):
-        return greedy_loop(
+    known = _one_token_policy(model, input_ids, horizon) if auto and not generation_config.do_sample else None
+    if known is not None and compile is False:
+        result = greedy_loop(
             model, input_ids, logits_processor, stopping_criteria, generation_config, model_kwargs, stats
         )
+        known.times.observe(1, time.perf_counter() - start, stats.new_tokens)
+        return result
     stats.horizon = supported_horizon(model, horizon, stats, family_reason)
 
     compiled = compile_options(compile, input_ids.device)
@@ -237,7 +240,7 @@ def jacobi_generate(
             blocks = StaticBlocks(model, forward, key, model_kwargs[key], stats.horizon, input_ids, mask)
             blocks.warm_up(out.ids, past)
         cache = blocks.cache
-        width = auto_width(model, blocks, stats.horizon) if auto and stats.per_row else None
+        width = policy = auto_width(model, blocks, stats.horizon) if auto and stats.per_row else None
         one_token = width is not None and width.best(len(blocks.rows), min(stats.horizon, out.remaining)) == 1
         if one_token:  # cheapest here: the plain one-token loop, which costs what AR's costs
             blocks, width, stats.horizon, stats.per_row = _ForwardBlocks(model, key, model_kwargs), None, 1, False
@@ -245,6 +248,10 @@ def jacobi_generate(
         decode_blocks(out, blocks, options, stats, vocab_size, generation_config, logits_processor, past, cache, width)
         if width is not None or one_token:
             stats.widths = width.chosen if width is not None else [1] * stats.forward_passes
+            if not policy.measured_now:
+                policy.times.observe(
+                    stats.widths[0] if stats.widths else 1, time.perf_counter() - start, out.new_tokens
+                )
     return finish(model, out, None if stats.per_row else blocks.cache, key, stats, start, generation_config)
 
 
@@ -280,10 +287,10 @@ def auto_width(model: Any, blocks: RowForward, horizon: int) -> WidthPolicy:
     return width_policy(model, _width_key(model, rows), horizon, measure)
 
 
-def _greedy_is_cheapest(model: Any, input_ids: torch.LongTensor, horizon: int) -> bool:
-    """Whether ``horizon="auto"`` already knows that one token per pass is cheapest for this batch size."""
+def _one_token_policy(model: Any, input_ids: torch.LongTensor, horizon: int) -> WidthPolicy | None:
+    """``horizon="auto"``'s policy when it already knows that one token per pass is best for this batch size."""
     policy = known_policy(model, _width_key(model, input_ids.shape[0]), horizon)
-    return policy is not None and policy.best(input_ids.shape[0], max(1, horizon - 1)) == 1
+    return policy if policy is not None and policy.best(input_ids.shape[0], max(1, horizon - 1)) == 1 else None
 
 
 def greedy_loop(

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from transformers.generation.logits_process import LogitsProcessorList
 
-from .cache import rollback
+from .cache import cache_length, rollback
 from .compat import window_inputs
 from .fixed_point import Output, accepted_length, process_window
 from .guesses import InitialGuess, Refiner
@@ -63,6 +63,8 @@ def per_row_reason(model: Any, model_kwargs: dict, key: str, batch: int, past: i
         return "an encoder-decoder model"
     if not layers or not hasattr(cache, "batch_select_indices") or "Static" in type(cache).__name__:
         return f"a {type(cache).__name__} (rows need a dynamic cache whose rows can be dropped)"
+    if any(getattr(layer, "keys", None) is None for layer in layers) or cache_length(cache) != past:
+        return "a cache that does not hold the prompt (the model re-reads the whole sequence)"
     for layer in layers:
         if getattr(layer, "sliding_window", None) is not None or "Sliding" in type(layer).__name__:
             return "sliding-window attention (holes in the cache would shift the window)"

@@ -14,6 +14,7 @@ tried first) and carried from call to call, whatever the batch size, since rows 
 from __future__ import annotations
 
 import bisect
+import statistics
 import time
 import weakref
 from collections.abc import Callable, Sequence
@@ -21,7 +22,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["CommitRates", "PassCost", "WidthPolicy", "candidate_widths", "known_policy", "width_policy"]
+__all__ = ["CallTimes", "CommitRates", "PassCost", "WidthPolicy", "candidate_widths", "known_policy", "width_policy"]
 
 _POLICIES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
@@ -100,37 +101,72 @@ class CommitRates:
         self.fed_rows[width] = self.fed_rows.get(width, 0.0) + float(fed_rows.sum())
 
 
+class CallTimes:
+    """Seconds per generated token that whole calls took, per width of their first block (newest ``keep``).
+
+    The pass-cost table times the forward alone; a call also pays the loop around it (input
+    preparation, logits, acceptance, the cache's bookkeeping), which differs between one token per
+    pass (transformers' own loop) and the row-by-row loop. These timings correct the table.
+    """
+
+    def __init__(self, keep: int = 5) -> None:
+        self.keep = keep
+        self.samples: dict[int, list[float]] = {}
+
+    def observe(self, width: int, seconds: float, tokens: int) -> None:
+        self.samples.setdefault(width, []).append(seconds / max(1, tokens))
+        del self.samples[width][: -self.keep]
+
+    def get(self, width: int) -> float | None:
+        values = self.samples.get(width)
+        return statistics.median(values) if values else None
+
+
 class WidthPolicy:
     """Chooses a block's window width (``cap``) and learns from what its passes committed (``observe``).
 
     The width is chosen at a block's first pass and kept for the block: the one of least expected
-    seconds per committed token, ``cost(rows * w) / (rows * rate(w))``, after each candidate has been
-    tried on ``explore`` row-passes (exploring costs speed, never exactness). A window wider than one
-    token must beat one token per pass by ``margin``: the measured cost is the forward alone, and a
-    multi-token pass also pays the loop's bookkeeping, which one token per pass (the AR loop) does not.
+    seconds per committed token. Before calls were timed that is the table's ``cost(rows * w) /
+    (rows * rate(w))``, after each width has been tried on ``explore`` row-passes (exploring costs
+    speed, never exactness), with a ``margin`` against one token per pass. Once a call at this batch
+    size was timed, the next one runs one token per pass (transformers' loop: AR's own cost) to time
+    that too; from then on timed widths count with their timings and the others with the table
+    scaled by how far the timed multi-token calls were off it.
     """
 
     def __init__(
-        self, cost: PassCost, rates: CommitRates, widths: Sequence[int], explore: int = 8, margin: float = 0.1
+        self,
+        cost: PassCost,
+        rates: CommitRates,
+        widths: Sequence[int],
+        times: CallTimes | None = None,
+        explore: int = 8,
+        margin: float = 0.1,
     ) -> None:
         self.cost = cost
         self.rates = rates
         self.widths = list(widths)
+        self.times = times if times is not None else CallTimes()
         self.explore = explore
         self.margin = margin
         self.chosen: list[int] = []
         self.current = self.widths[-1]
+        self.measured_now = False
 
     def best(self, rows: int, most: int) -> int:
         candidates = sorted({*(w for w in self.widths if w < most), most}, reverse=True)
         untried = [w for w in candidates if self.rates.seen(w) < self.explore]
         if untried:
             return untried[0]
-
-        def per_token(w: int) -> float:
-            return self.cost(rows * w) / (rows * self.rates.rate(w)) * (1.0 if w == 1 else 1.0 + self.margin)
-
-        return min(candidates, key=per_token)
+        table = {w: self.cost(rows * w) / (rows * self.rates.rate(w)) for w in candidates}
+        timed = {w: t for w in candidates if (t := self.times.get(w)) is not None}
+        if not timed:
+            return min(candidates, key=lambda w: table[w] * (1.0 if w == 1 else 1.0 + self.margin))
+        if 1 not in timed:
+            return 1  # the reference: what one token per pass costs here
+        wide = [timed[w] / table[w] for w in timed if w > 1]
+        scale = statistics.median(wide) if wide else 1.0 + self.margin
+        return min(candidates, key=lambda w: timed.get(w, table[w] * scale))
 
     def cap(self, open_: torch.LongTensor, pass_index: int) -> torch.LongTensor:
         """Tokens to feed each row this pass: its open positions, at most the block's width."""
@@ -143,18 +179,28 @@ class WidthPolicy:
         self.rates.observe(self.current, fed, accepted)
 
 
+def _kept(model: Any) -> dict[str, Any]:
+    return _POLICIES.setdefault(model, {"rates": CommitRates(), "costs": {}, "times": {}})
+
+
 def known_policy(model: Any, key: Any, horizon: int) -> WidthPolicy | None:
     """The model's policy for ``key`` if its pass cost was measured already (None: not yet)."""
     kept = _POLICIES.get(model)
     cost = None if kept is None else kept["costs"].get((key, horizon))
-    return None if cost is None else WidthPolicy(cost, kept["rates"], candidate_widths(horizon))
+    if cost is None:
+        return None
+    return WidthPolicy(
+        cost, kept["rates"], candidate_widths(horizon), kept["times"].setdefault((key, horizon), CallTimes())
+    )
 
 
 def width_policy(model: Any, key: Any, horizon: int, measure: Callable[[Sequence[int]], PassCost]) -> WidthPolicy:
     """The model's policy for ``key`` (batch size, dtype, device): its pass cost is measured on first use."""
-    kept = _POLICIES.setdefault(model, {"rates": CommitRates(), "costs": {}})
-    widths = candidate_widths(horizon)
-    cost = kept["costs"].get((key, horizon))
-    if cost is None:
-        cost = kept["costs"][(key, horizon)] = measure(widths)
-    return WidthPolicy(cost, kept["rates"], widths)
+    kept = _kept(model)
+    fresh = (key, horizon) not in kept["costs"]
+    if fresh:
+        kept["costs"][(key, horizon)] = measure(candidate_widths(horizon))
+    times = kept["times"].setdefault((key, horizon), CallTimes())
+    policy = WidthPolicy(kept["costs"][(key, horizon)], kept["rates"], candidate_widths(horizon), times)
+    policy.measured_now = fresh  # a call that measured the table is not timed: it paid for the measuring
+    return policy

@@ -6,7 +6,8 @@ batch of distinct observations replayed from a recorded dataset; AR (transformer
 Jacobi with the batch committing jointly (what every row agrees on: the engine before per-row
 progress), Jacobi row by row, and Jacobi with ``horizon="auto"`` decode the same batch in turn
 (rotated order), after one untimed warm-up call per decoder and batch size (``first_call_s``: for
-"auto" it holds the pass-cost measurement). Records: median seconds per call, the ratio to AR,
+"auto" it holds the pass-cost measurement) and ``--auto-warmup`` more for "auto", which it uses to
+time its table's choice and one token per pass at this batch size. Records: median seconds per call, the ratio to AR,
 passes and tokens fed per call, and whether the tokens equal AR's on every call.
 """
 
@@ -52,7 +53,12 @@ def learn(policy: Any, observations: Sequence[Observation], calls: int) -> float
 
 
 def run(
-    policy: Any, observations: Sequence[Observation], batches: Sequence[int], calls: int, progress: bool = True
+    policy: Any,
+    observations: Sequence[Observation],
+    batches: Sequence[int],
+    calls: int,
+    progress: bool = True,
+    auto_warmup: int = 2,
 ) -> list[dict[str, Any]]:
     """One record per (batch size, decoder); every decoder decodes the same ``calls`` batches, interleaved."""
     records = []
@@ -64,6 +70,8 @@ def run(
         for name, options in DECODERS.items():  # warm-up: allocation, and "auto"'s pass-cost measurement
             first[name] = _call(policy, groups[0], options)[2]
             bar.update()
+        for c in range(auto_warmup):  # "auto" times a call at its table's width and one at one token per pass
+            _call(policy, groups[(c + 1) % len(groups)], DECODERS["jacobi_auto"])
         seconds: dict[str, list[float]] = {name: [] for name in DECODERS}
         passes: dict[str, list[int]] = {name: [] for name in DECODERS}
         fed: dict[str, list[int]] = {name: [] for name in DECODERS}
@@ -148,6 +156,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--batches", default="1,4,16,32,50", help="batch sizes, comma-separated")
     p.add_argument("--calls", type=int, default=3, help="timed calls per batch size and decoder")
     p.add_argument("--learn", type=int, default=8, help='untimed batch-1 calls that let horizon="auto" try each width')
+    p.add_argument("--auto-warmup", type=int, default=2, help='untimed "auto" calls per batch size after the first')
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--per-episode", type=int, default=8)
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/batches_so101.json"))
@@ -177,7 +186,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     )
     with torch.no_grad():
         learn_s = learn(policy, observations, args.learn)
-        records = run(policy, observations, args.batch_sizes, args.calls, progress=not args.no_progress)
+        records = run(policy, observations, args.batch_sizes, args.calls, not args.no_progress, args.auto_warmup)
     report = {
         "benchmark": "pdvla bench batches",
         "machine": machine_info(),
@@ -185,7 +194,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         "dataset": display_path(root),
         "observations": len(observations),
         "new_tokens": policy.chunk_format.n_action_tokens + 1,
-        "auto_learning": {"calls": args.learn, "seconds": learn_s},
+        "auto_learning": {"calls": args.learn, "seconds": learn_s, "warmup_calls_per_batch": args.auto_warmup},
         "records": records,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
