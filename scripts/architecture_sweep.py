@@ -113,6 +113,18 @@ def _alarm(signum: int, frame: Any) -> None:
     raise Timeout
 
 
+def jacobi_run(model: Any, kwargs: dict[str, Any], **options: Any) -> tuple[Any, dict[str, Any] | None]:
+    """Jacobi's output, or the outcome that ends the check: refused (our ValueError) or crash."""
+    try:
+        return model.generate(**kwargs, decoding="jacobi", **options), None
+    except ValueError as err:
+        if "pdvla" in "".join(traceback.format_tb(err.__traceback__)):
+            return None, {"result": "refused", "detail": str(err)[:200]}
+        return None, {"result": "crash", "detail": f"ValueError: {str(err)[:160]}"}
+    except Exception as err:  # noqa: BLE001
+        return None, {"result": "crash", "detail": f"{type(err).__name__}: {str(err)[:160]}"}
+
+
 def check(model: Any, jacobi_options: dict[str, Any] | None = None) -> dict[str, Any]:
     ids = torch.randint(10, min(vocab_size(model), 1000), (1, 6), generator=torch.Generator().manual_seed(0))
     kwargs = dict(input_ids=ids, attention_mask=torch.ones_like(ids), max_new_tokens=NEW_TOKENS, do_sample=False,
@@ -127,14 +139,9 @@ def check(model: Any, jacobi_options: dict[str, Any] | None = None) -> dict[str,
     for horizon in (1, 4, NEW_TOKENS):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            try:
-                jac = model.generate(**kwargs, decoding="jacobi", horizon=horizon, seed=0, **(jacobi_options or {}))
-            except ValueError as err:
-                if "pdvla" in "".join(traceback.format_tb(err.__traceback__)):
-                    return {"result": "refused", "detail": str(err)[:200]}
-                return {"result": "crash", "detail": f"ValueError: {str(err)[:160]}"}
-            except Exception as err:  # noqa: BLE001
-                return {"result": "crash", "detail": f"{type(err).__name__}: {str(err)[:160]}"}
+            jac, ended = jacobi_run(model, kwargs, horizon=horizon, seed=0, **(jacobi_options or {}))
+            if ended is not None:
+                return ended
         gap = max(float((a - b).abs().max()) for a, b in zip(ar.logits, jac.logits, strict=True))
         scale = max(float(a.abs().max()) for a in ar.logits) or 1.0
         if not torch.equal(ar.sequences, jac.sequences) or gap > 1e-3 * scale + 1e-4:
@@ -164,14 +171,9 @@ def check_rows(model: Any) -> dict[str, Any]:
             guesses[row, cell] = (guesses[row, cell] + 1) % min(vocab_size(model), 1000)
     outcome: dict[str, Any] = {"result": "exact", "passes": {}}
     for horizon in (1, 4, NEW_TOKENS):
-        try:
-            jac = model.generate(**kwargs, decoding="jacobi", horizon=horizon, init=guesses)
-        except ValueError as err:
-            if "pdvla" in "".join(traceback.format_tb(err.__traceback__)):
-                return {"result": "refused", "detail": str(err)[:200]}
-            return {"result": "crash", "detail": f"ValueError: {str(err)[:160]}"}
-        except Exception as err:  # noqa: BLE001
-            return {"result": "crash", "detail": f"{type(err).__name__}: {str(err)[:160]}"}
+        jac, ended = jacobi_run(model, kwargs, horizon=horizon, init=guesses)
+        if ended is not None:
+            return ended
         if not torch.equal(ar.sequences, jac.sequences):
             return {"result": "MISMATCH", "detail": f"horizon {horizon}, row by row: {jac.jacobi.per_row}"}
         outcome["passes"][horizon] = jac.jacobi.forward_passes

@@ -75,3 +75,33 @@ def test_gpu_script_runs_on_a_cpu(tmp_path: Path) -> None:
     assert set(report["pass_cost"][0]["seconds"]) == {"1", "2"}
     assert str(root) not in text and str(tmp_path) not in text  # no absolute path of this machine
     assert (tmp_path / "gpu_cpu.md").read_text().startswith("# `pdvla bench gpu`")
+
+
+def test_bench_batches_records_every_decoder_per_batch_size(
+    so101_dataset: Path, so101_checkpoint: Path, tmp_path: Path
+) -> None:
+    """``pdvla bench batches``: AR, joint, row by row and auto at each batch size, all with AR's tokens."""
+    out = tmp_path / "batches.json"
+    args = ["bench", "batches", "--policy", str(so101_checkpoint), "--dataset", str(so101_dataset),
+            "--batches", "1,3", "--calls", "1", "--learn", "2", "--auto-warmup", "1", "--episodes", "1",
+            "--per-episode", "4", "--out", str(out), "--no-progress"]  # fmt: skip
+    assert main(args) == 0
+    report = json.loads(out.read_text())
+    records = {(r["batch_size"], r["decoder"]): r for r in report["records"]}
+    assert set(records) == {(b, d) for b in (1, 3) for d in ("ar", "jacobi_joint", "jacobi_rows", "jacobi_auto")}
+    assert all(r["same_tokens_as_ar"] for r in records.values())
+    assert records[(3, "ar")]["passes_per_call"] == 20 and records[(3, "jacobi_rows")]["passes_per_call"] < 20
+    assert "machine" in report and out.with_suffix(".png").stat().st_size > 0
+    assert "| 3 | jacobi_auto |" in out.with_suffix(".md").read_text()
+
+
+def test_bench_eval_runs_lerobot_eval_batches(so101_checkpoint: Path, tmp_path: Path) -> None:
+    """``pdvla bench eval``: lerobot-eval's eval_policy over vectorised envs, every setting with AR's actions."""
+    out = tmp_path / "eval.json"
+    args = ["bench", "eval", "--policy", str(so101_checkpoint), "--batches", "2", "--repeats", "1",
+            "--episode-length", "6", "--image-size", "32", "--out", str(out), "--no-progress"]  # fmt: skip
+    assert main(args) == 0
+    records = json.loads(out.read_text())["records"]
+    assert {r["setting"] for r in records} == {"ar", "jacobi_joint", "jacobi_rows", "jacobi_auto"}
+    assert all(r["same_actions_as_ar"] and r["batch_size"] == 2 and r["episodes"] == 2 for r in records)
+    assert all(r["calls_per_eval"] >= 2 for r in records)

@@ -27,6 +27,7 @@ from ..io import atomic_write_json, atomic_write_text
 from ..shipped import checkpoint_path, display_path
 from ..sim.cli import dataset_root
 from .machine import machine_info, timed
+from .tables import markdown_rows, ratio, yes_no
 from .vla import Observation, load_policy, replay_observations
 
 __all__ = ["DECODERS", "main", "markdown_table", "run"]
@@ -42,7 +43,9 @@ DECODERS: dict[str, dict[str, Any]] = {
 def _call(policy: Any, group: Sequence[Observation], options: dict[str, Any]) -> tuple[np.ndarray, dict, float]:
     images = [obs.images for obs in group]
     states = None if group[0].state is None else np.stack([obs.state for obs in group])
-    fn = lambda: policy.predict_action_chunks(images, [o.instruction for o in group], states, seed=0, **options)  # noqa: E731
+    texts = [o.instruction for o in group]
+    options = {"seed": 0, "on_malformed": "constrained", **options}  # a malformed chunk: re-decoded under the grammar
+    fn = lambda: policy.predict_action_chunks(images, texts, states, **options)  # noqa: E731
     (_, stats), seconds = timed(fn, policy.device)
     return np.asarray(stats["token_ids"]), stats, seconds
 
@@ -114,18 +117,28 @@ def run(
     return records
 
 
+HEADER = (
+    "batch",
+    "decoder",
+    "median s/call",
+    "vs AR",
+    "per-call ratio",
+    "passes/call",
+    "tokens fed/call",
+    "same as AR",
+)
+
+
 def markdown_table(records: Sequence[dict[str, Any]]) -> str:
-    lines = [
-        "| batch | decoder | median s/call | vs AR | per-call ratio | passes/call | tokens fed/call | same as AR |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for r in records:
-        lines.append(
-            f"| {r['batch_size']} | {r['decoder']} | {r['median_s']:.4f} | {r['speedup_vs_ar']:.2f}x | "
-            f"{r['median_per_call_ratio']:.2f}x | {r['passes_per_call']:.1f} | {r['tokens_fed_per_call']:.0f} | "
-            f"{'yes' if r['same_tokens_as_ar'] else 'NO'} |"
-        )
-    return "\n".join(lines) + "\n"
+    return markdown_rows(
+        HEADER,
+        (
+            [str(r["batch_size"]), r["decoder"], f"{r['median_s']:.4f}", ratio(r["speedup_vs_ar"])]
+            + [ratio(r["median_per_call_ratio"]), f"{r['passes_per_call']:.1f}", f"{r['tokens_fed_per_call']:.0f}"]
+            + [yes_no(r["same_tokens_as_ar"])]
+            for r in records
+        ),
+    )
 
 
 def plot(records: Sequence[dict[str, Any]], path: Path) -> Path:

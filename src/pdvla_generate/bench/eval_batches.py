@@ -27,6 +27,7 @@ from tqdm.auto import tqdm
 from ..io import atomic_write_json, atomic_write_text
 from ..shipped import checkpoint_path, display_path
 from .machine import machine_info
+from .tables import markdown_rows, ratio, yes_no
 
 __all__ = ["SETTINGS", "main", "markdown_table", "run"]
 
@@ -125,19 +126,20 @@ def _same(a: list[np.ndarray], b: list[np.ndarray]) -> bool:
     return len(a) == len(b) and all(x.shape == y.shape and bool((x == y).all()) for x, y in zip(a, b))
 
 
+HEADER = ("batch (envs)", "setting", "policy s", "policy vs AR", "eval wall s", "eval vs AR", "passes/call")
+HEADER += ("success %", "same actions as AR")
+
+
 def markdown_table(records: Sequence[dict[str, Any]]) -> str:
-    lines = [
-        "| batch (envs) | setting | policy s | policy vs AR | eval wall s | eval vs AR | passes/call | success % |"
-        " same actions as AR |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in records:
-        lines.append(
-            f"| {r['batch_size']} | {r['setting']} | {r['policy_s']:.2f} | {r['policy_speedup_vs_ar']:.2f}x | "
-            f"{r['eval_wall_s']:.2f} | {r['eval_speedup_vs_ar']:.2f}x | {r['passes_per_call']:.1f} | "
-            f"{r['pc_success']:.0f} | {'yes' if r['same_actions_as_ar'] else 'NO'} |"
-        )
-    return "\n".join(lines) + "\n"
+    return markdown_rows(
+        HEADER,
+        (
+            [str(r["batch_size"]), r["setting"], f"{r['policy_s']:.2f}", ratio(r["policy_speedup_vs_ar"])]
+            + [f"{r['eval_wall_s']:.2f}", ratio(r["eval_speedup_vs_ar"]), f"{r['passes_per_call']:.1f}"]
+            + [f"{r['pc_success']:.0f}", yes_no(r["same_actions_as_ar"])]
+            for r in records
+        ),
+    )
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -147,6 +149,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--batches", default="1,4,16", help="--eval.batch_size values, comma-separated")
     p.add_argument("--episodes-per-env", type=int, default=1)
     p.add_argument("--episode-length", type=int, default=None, help="steps per episode (default: the env's)")
+    p.add_argument("--image-size", type=int, default=None, help="SO-101 camera size (default: the env's)")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--out", type=Path, default=None, help="default: benchmarks/results/eval_batches_<env>.json")
@@ -173,6 +176,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     env_cfg = SO101PDVLAEnv() if args.env == "so101" else AlohaPDVLAEnv()
     if args.episode_length is not None:
         env_cfg = dataclasses.replace(env_cfg, episode_length=args.episode_length)
+    if args.image_size is not None and args.env == "so101":
+        env_cfg = dataclasses.replace(env_cfg, image_size=args.image_size)
     policy = PDVLAPolicy.from_pretrained(str(args.policy))
     records = run(
         policy, env_cfg, args.batch_sizes, args.episodes_per_env, args.repeats, args.seed, not args.no_progress
