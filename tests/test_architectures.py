@@ -120,6 +120,20 @@ def test_exact_when_passes_commit_several_tokens(exact_family):
     assert committed_several, f"{name}: no pass committed more than one token"
 
 
+@pytest.mark.parametrize("name", ENCODER_DECODER)
+def test_encoder_decoder_padded_batch(name):
+    """A padded batch: the encoder's attention_mask stays the prompt's (it once grew with every pass: a crash)."""
+    model = build(name)
+    ids = torch.cat(prompts(model), dim=0)
+    mask = torch.ones_like(ids)
+    mask[1, :2] = mask[2, :4] = 0
+    ar = decode(model, ids, attention_mask=mask)
+    for horizon in (4, NEW_TOKENS):
+        jac = decode(model, ids, attention_mask=mask, decoding="jacobi", horizon=horizon, seed=0)
+        assert_same(ar, jac)
+        assert not jac.jacobi.per_row
+
+
 @pytest.mark.skipif(RECORDS_RECURRENT_STATES, reason="this release records recurrent states (exact above)")
 @pytest.mark.parametrize("name", STATE_SPACE)
 def test_state_space_without_recorded_states_falls_back_or_is_refused(name):
@@ -328,3 +342,31 @@ def test_a_model_that_keeps_no_cache_is_still_exact():
     model = pg.enable(transformers.OpenAIGPTLMHeadModel(config).eval())
     for ids in prompts(model, 2):
         assert_same(decode(model, ids), decode(model, ids, decoding="jacobi", horizon=4))
+
+
+def _padded_rows_run(model):
+    """AR and Jacobi (tokens only) on a left-padded batch of three whose guesses make rows accept differently."""
+    ids = torch.cat(prompts(model), dim=0)
+    mask = torch.ones_like(ids)
+    mask[1, :2] = mask[2, :4] = 0
+    kwargs = dict(input_ids=ids, attention_mask=mask, max_new_tokens=NEW_TOKENS, do_sample=False,
+                  min_new_tokens=NEW_TOKENS, return_dict_in_generate=True)  # fmt: skip
+    ar = model.generate(**kwargs)
+    guesses = ar.sequences[:, -NEW_TOKENS:].clone()
+    for row, cell in enumerate((2, 5, 3)):
+        guesses[row, cell] = (guesses[row, cell] + 1) % model.config.vocab_size
+    return ar, model.generate(**kwargs, decoding="jacobi", horizon=NEW_TOKENS, init=guesses)
+
+
+@pytest.mark.skipif(not GIT_WINDOWS_WORK, reason="GIT's windows are exact from 5.27 on (it falls back before)")
+def test_git_decodes_a_batch_jointly_and_row_by_row_would_differ(monkeypatch):
+    """GIT builds its image-prefix mask its own way: holes in the cache change its output (the --rows sweep)."""
+    from pdvla_generate import rows
+
+    model = git_model()
+    ar, jac = _padded_rows_run(model)
+    assert torch.equal(ar.sequences, jac.sequences) and not jac.jacobi.per_row
+    assert "git" in jac.jacobi.joint_reason
+    monkeypatch.setattr(rows, "ROWS_REFUSED", {})
+    ar, jac = _padded_rows_run(model)
+    assert jac.jacobi.per_row and not torch.equal(ar.sequences, jac.sequences)

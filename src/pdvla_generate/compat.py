@@ -117,17 +117,19 @@ def output_cache(outputs: Any) -> Any:
     return None
 
 
-def extend_kwargs(model_kwargs: dict, n: int) -> dict:
+def extend_kwargs(model_kwargs: dict, n: int, encoder_decoder: bool = False) -> dict:
     """Per-token inputs extended by ``n`` positions, as ``n`` one-token generate steps would do.
 
-    Attention mask: ones; token type ids: the last value repeated (PaliGemma's generated tokens);
-    multimodal token types: zeros (text); position ids: counting on from the last one.
+    Attention mask: ones (an encoder-decoder's ``attention_mask`` is the encoder's and stays; its
+    ``decoder_attention_mask`` grows); token type ids: the last value repeated (PaliGemma's generated
+    tokens); multimodal token types: zeros (text); position ids: counting on from the last one.
     """
     if n == 0:
         return model_kwargs
     out = dict(model_kwargs)
-    if (mask := out.get("attention_mask")) is not None and mask.dim() == 2:
-        out["attention_mask"] = torch.cat([mask, mask.new_ones(mask.shape[0], n)], dim=-1)
+    name = "decoder_attention_mask" if encoder_decoder else "attention_mask"
+    if (mask := out.get(name)) is not None and mask.dim() == 2:
+        out[name] = torch.cat([mask, mask.new_ones(mask.shape[0], n)], dim=-1)
     if (types := out.get("token_type_ids")) is not None:
         out["token_type_ids"] = torch.cat([types, types[:, -1:].expand(-1, n)], dim=-1)
     if (mm := out.get("mm_token_type_ids")) is not None:
@@ -152,7 +154,7 @@ def window_inputs(model: Any, sequence: torch.LongTensor, k: int, past: int, mod
 
     ``model_kwargs`` describe the committed ``past`` positions; they are extended here, not in place.
     """
-    kwargs = extend_kwargs(model_kwargs, k)
+    kwargs = extend_kwargs(model_kwargs, k, bool(getattr(model.config, "is_encoder_decoder", False)))
     kwargs.pop("inputs_embeds", None)
     extra: dict[str, Any] = {}
     if "cache_position" in kwargs:

@@ -149,7 +149,7 @@ class _ForwardBlocks:
     def keep(self, past: int, fed: int, kept: int) -> None:
         with window_errors(self.model, fed):
             self.kwargs[self.key] = rollback(self.cache, past + fed, past + kept)
-        self.kwargs = extend_kwargs(self.kwargs, kept)
+        self.kwargs = extend_kwargs(self.kwargs, kept, bool(getattr(self.model.config, "is_encoder_decoder", False)))
 
 
 def jacobi_generate(
@@ -311,6 +311,7 @@ def greedy_loop(
     new = sequences.shape[1] - input_ids.shape[1]
     stats.horizon, stats.new_tokens, stats.forward_passes = 1, new, max(0, new - 1)
     stats.widths = [1] * stats.forward_passes
+    stats.tokens_fed = input_ids.shape[0] * stats.forward_passes
     stats.joint_reason = 'horizon="auto" chose one token per pass: transformers\' own greedy loop'
     stats.wall_time_s = time.perf_counter() - start
     remember(model, stats)

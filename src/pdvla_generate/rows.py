@@ -53,6 +53,19 @@ _WINDOW_INPUTS = {
 }
 
 
+# positions or masks these families build their own way, so holes in the cache change their output
+# (found by ``scripts/architecture_sweep.py --rows``: exact jointly, silently wrong row by row)
+ROWS_REFUSED = {
+    "git": "its image-prefix attention mask is built from the sequence length, not from the 2-D mask",
+    **dict.fromkeys(
+        ("kosmos-2", "kosmos_2_text_model", "kosmos-2.5", "kosmos_2_5_text_model"),
+        "its image-token position mask follows the sequence, not the rows",
+    ),
+    "hyperclovax_vision_v2": "its multimodal positions are its own, not the position ids it is given",
+    "ovis2_5": "its multimodal positions are its own, not the position ids it is given",
+}
+
+
 def per_row_reason(model: Any, model_kwargs: dict, key: str, batch: int, past: int) -> str | None:
     """Why this call cannot decode row by row (None when it can)."""
     cache = model_kwargs.get(key)
@@ -61,6 +74,8 @@ def per_row_reason(model: Any, model_kwargs: dict, key: str, batch: int, past: i
         return "one row"
     if getattr(model.config, "is_encoder_decoder", False):
         return "an encoder-decoder model"
+    if (model_type := getattr(model.config, "model_type", None)) in ROWS_REFUSED:
+        return f"{model_type}: {ROWS_REFUSED[model_type]}"
     if not layers or not hasattr(cache, "batch_select_indices") or "Static" in type(cache).__name__:
         return f"a {type(cache).__name__} (rows need a dynamic cache whose rows can be dropped)"
     if any(getattr(layer, "keys", None) is None for layer in layers) or cache_length(cache) != past:
