@@ -303,3 +303,13 @@ def test_auto_hands_a_one_token_batch_to_transformers_greedy_loop(monkeypatch):
     assert same(ar, first) and same(ar, second)
     assert second.jacobi.forward_passes == second.sequences.shape[1] - kwargs["input_ids"].shape[1] - 1
     assert pg.last_stats(m) is second.jacobi
+
+
+def test_rows_that_converged_an_earlier_block_wait_for_it():
+    """Blocks shorter than the output: a row done with its block is fed nothing it keeps until the block ends."""
+    m = model("llama")
+    kwargs = inputs(m, seed=11, batch_size=3, prompt_len=9, padding=True)
+    ar, jac, _ = near_answer(m, kwargs, 30, 10, [(), (4, 7), (2,)])
+    assert same(ar, jac) and jac.jacobi.per_row
+    assert all(a >= 1 for a in jac.jacobi.accepted_per_iteration), "every pass commits for the rows it feeds"
+    assert len(jac.jacobi.iterations) == 3

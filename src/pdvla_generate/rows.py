@@ -293,7 +293,7 @@ class _Block:
         if self.eos is not None:
             self.ended[live] |= (torch.isin(new, self.eos) & (steps < accept[:, None])).any(-1)
         self.done[live] = done + accept
-        stats.accepted_per_iteration.append(int(accept.min()))
+        stats.accepted_per_iteration.append(int(accept[fed > 0].min()))
         return bool((self.open() > 0).any())
 
     def refine(self, refine: Refiner, out: Output) -> None:
