@@ -144,14 +144,14 @@ def test_processors_see_each_rows_own_prefix(arch):
 
 def test_joint_reasons():
     cases = {
-        "paligemma": "token_type_ids",
-        "mistral": "sliding-window",
+        "paligemma": ("token_type_ids", "prefix-LM mask"),  # the second before transformers 5.27
+        "mistral": ("sliding-window",),
     }
-    for arch, reason in cases.items():
+    for arch, reasons in cases.items():
         m = model(arch)
         kwargs = inputs(m, seed=1, batch_size=2, padding=True)
         out = m.generate(**kwargs, max_new_tokens=8, **TOKENS, decoding="jacobi")
-        assert not out.jacobi.per_row and reason in out.jacobi.joint_reason, (arch, out.jacobi.joint_reason)
+        assert not out.jacobi.per_row and any(r in out.jacobi.joint_reason for r in reasons), out.jacobi
     m = model("llama")
     kwargs = inputs(m, seed=1, batch_size=2, padding=True)
     scored = m.generate(**kwargs, max_new_tokens=8, **TOKENS, output_scores=True, decoding="jacobi")

@@ -22,6 +22,8 @@ import inspect
 from typing import Any
 
 import torch
+import transformers
+from packaging.version import Version
 from transformers.generation.logits_process import LogitsProcessorList
 
 from .cache import cache_length, rollback
@@ -32,7 +34,9 @@ from .stats import JacobiStats, count_fixed
 from .support import window_errors
 from .width import WidthPolicy
 
-__all__ = ["RowForward", "per_row_reason", "solve_rows"]
+__all__ = ["ROWS_REFUSED", "ROWS_REFUSED_BEFORE", "RowForward", "per_row_reason", "solve_rows"]
+
+RELEASE = Version(transformers.__version__)
 
 # what a window may carry besides the tokens; anything else per row (token types, cross-attention
 # states, 3-D positions) would have to follow the rows and their holes, so such models decode jointly
@@ -66,6 +70,12 @@ ROWS_REFUSED = {
 }
 
 
+# families whose own masks ignored the holes on older releases (found by the --rows sweep there)
+ROWS_REFUSED_BEFORE = {
+    "paligemma": ("5.27", "its prefix-LM mask over a multi-token window ignores the holes before transformers 5.27"),
+}
+
+
 def per_row_reason(model: Any, model_kwargs: dict, key: str, batch: int, past: int) -> str | None:
     """Why this call cannot decode row by row (None when it can)."""
     cache = model_kwargs.get(key)
@@ -76,6 +86,8 @@ def per_row_reason(model: Any, model_kwargs: dict, key: str, batch: int, past: i
         return "an encoder-decoder model"
     if (model_type := getattr(model.config, "model_type", None)) in ROWS_REFUSED:
         return f"{model_type}: {ROWS_REFUSED[model_type]}"
+    if model_type in ROWS_REFUSED_BEFORE and RELEASE < Version(ROWS_REFUSED_BEFORE[model_type][0]):
+        return f"{model_type}: {ROWS_REFUSED_BEFORE[model_type][1]}"
     if not layers or not hasattr(cache, "batch_select_indices") or "Static" in type(cache).__name__:
         return f"a {type(cache).__name__} (rows need a dynamic cache whose rows can be dropped)"
     if any(getattr(layer, "keys", None) is None for layer in layers) or cache_length(cache) != past:

@@ -174,7 +174,10 @@ def no_cache_message(model: Any, model_kwargs: dict) -> str:
     """Why there is no cache to decode on: switched off by the caller, a state-space cache this release
     cannot roll back, or a model that keeps none."""
     if model_kwargs.get("use_cache") is False:
-        return "decoding='jacobi' needs a KV cache: call generate with use_cache=True (the default)"
+        return (
+            "decoding='jacobi' needs a KV cache, and this call runs with use_cache=False (passed to generate, or "
+            f"the default of {type(model).__name__}'s config or generation config): call generate with use_cache=True"
+        )
     if _has_state_space_layers(model):
         return (
             f"{type(model).__name__} keeps the state of its state-space / linear-attention layers in its own cache, "
