@@ -73,6 +73,7 @@ ROWS_REFUSED = {
 # families whose own masks ignored the holes on older releases (found by the --rows sweep there)
 ROWS_REFUSED_BEFORE = {
     "paligemma": ("5.27", "its prefix-LM mask over a multi-token window ignores the holes before transformers 5.27"),
+    "ctrl": ("5", "its 4.x attention mask over a multi-token window ignores the holes"),
 }
 
 
