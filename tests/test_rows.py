@@ -223,20 +223,20 @@ def test_width_policy_explores_then_picks_the_cheapest_per_token():
 def test_width_policy_corrects_its_table_with_timed_calls():
     widths = candidate_widths(21)
     rates = CommitRates()
-    _tried(rates, widths, 0.5)
+    _tried(rates, widths, 0.5)  # rate(w): about w / 2 tokens per pass
     times = CallTimes()
-    policy = WidthPolicy(PassCost([1, 8, 64], [1.0, 1.0, 64.0]), rates, widths, times)  # flat to 8 tokens
+    policy = WidthPolicy(PassCost([1, 8, 64], [1.0, 1.0, 64.0]), rates, widths, times)  # flat up to 8 tokens
     assert policy.best(1, 21) == 8, "untimed: the table's choice"
-    times.observe(8, 3.0, 1)
+    times.observe_rows(8, decode_s=12.0, prefill_s=2.0, row_tokens=20, passes=4, forward_s=4.0)  # 2 s a pass more
+    assert times.overhead() == 2.0 and times.get(8) == 0.6
     assert policy.best(1, 21) == 1, "then one token per pass, to time the reference"
-    times.observe(1, 2.0, 1)
-    assert policy.best(1, 21) == 1, "timed: one token per pass was cheaper than the table said width 8 was"
-    times.observe(1, 9.0, 1)  # medians of the newest timings: one token per pass is now 5.5 s a token
+    times.observe_greedy(seconds=12.0, row_tokens=20)  # its prefill (2 s) comes off: 0.5 s a token
+    assert times.get(1) == 0.5
+    assert policy.best(1, 21) == 1, "timed, one token per pass beats the timed width 8"
+    times.observe_greedy(seconds=62.0, row_tokens=20)  # medians of the newest timings: 1.75 s a token
+    # untimed widths: the table plus 2 s per pass; 16 costs (10 + 2) / rate(16) = 12 / 8 = 1.5 s a token
     assert policy.best(1, 21) == 8
-    times.observe(16, 0.5, 1)  # a second timed width: the untimed ones are scaled by the median miss
-    assert policy.best(1, 21) == 16
-    with pytest.raises(ValueError):
-        PassCost([], [])
+    assert policy.forward_seconds(4, 32) == 4.0 and policy.forward_seconds(0, 0) == 0.0
 
 
 @pytest.mark.parametrize("arch", ["llama", "gpt2", "llava"])

@@ -204,7 +204,7 @@ def jacobi_generate(
         result = greedy_loop(
             model, input_ids, logits_processor, stopping_criteria, generation_config, model_kwargs, stats
         )
-        known.times.observe(1, time.perf_counter() - start, stats.new_tokens)
+        known.times.observe_greedy(time.perf_counter() - start, input_ids.shape[0] * stats.new_tokens)
         return result
     stats.horizon = supported_horizon(model, horizon, stats, family_reason)
 
@@ -240,7 +240,7 @@ def jacobi_generate(
             blocks = StaticBlocks(model, forward, key, model_kwargs[key], stats.horizon, input_ids, mask)
             blocks.warm_up(out.ids, past)
         cache = blocks.cache
-        width = policy = auto_width(model, blocks, stats.horizon) if auto and stats.per_row else None
+        width = auto_width(model, blocks, stats.horizon) if auto and stats.per_row else None
         one_token = width is not None and width.best(len(blocks.rows), min(stats.horizon, out.remaining)) == 1
         if one_token:  # cheapest here: the plain one-token loop, which costs what AR's costs
             blocks, width, stats.horizon, stats.per_row = _ForwardBlocks(model, key, model_kwargs), None, 1, False
@@ -248,9 +248,13 @@ def jacobi_generate(
         decode_blocks(out, blocks, options, stats, vocab_size, generation_config, logits_processor, past, cache, width)
         if width is not None or one_token:
             stats.widths = width.chosen if width is not None else [1] * stats.forward_passes
-            if not policy.measured_now:
-                policy.times.observe(
-                    stats.widths[0] if stats.widths else 1, time.perf_counter() - start, out.new_tokens
+            if width is not None and not width.measured_now:  # a call that measured the table paid for it
+                decode_s = time.perf_counter() - start - stats.prefill_time_s
+                forward_s = width.forward_seconds(stats.forward_passes, stats.tokens_fed)
+                rows = input_ids.shape[0]
+                first = stats.widths[0] if stats.widths else 1
+                width.times.observe_rows(
+                    first, decode_s, stats.prefill_time_s, rows * out.new_tokens, stats.forward_passes, forward_s
                 )
     return finish(model, out, None if stats.per_row else blocks.cache, key, stats, start, generation_config)
 

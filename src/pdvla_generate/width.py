@@ -102,36 +102,57 @@ class CommitRates:
 
 
 class CallTimes:
-    """Seconds per generated token that whole calls took, per width of their first block (newest ``keep``).
+    """What whole calls took at this batch size: decoding seconds per committed row-token per width.
 
-    The pass-cost table times the forward alone; a call also pays the loop around it (input
-    preparation, logits, acceptance, the cache's bookkeeping), which differs between one token per
-    pass (transformers' own loop) and the row-by-row loop. These timings correct the table.
+    The pass-cost table times the forward alone; a pass also pays the loop around it (input
+    preparation, logits, acceptance, the cache's bookkeeping). Row-by-row calls tell that overhead per
+    pass (their decoding time minus the table's forwards); calls of transformers' own one-token loop
+    give the reference, their prefill taken off with the prefill the row-by-row calls measured.
     """
 
     def __init__(self, keep: int = 5) -> None:
         self.keep = keep
         self.samples: dict[int, list[float]] = {}
+        self.overheads: list[float] = []
+        self.prefills: list[float] = []
 
-    def observe(self, width: int, seconds: float, tokens: int) -> None:
-        self.samples.setdefault(width, []).append(seconds / max(1, tokens))
-        del self.samples[width][: -self.keep]
+    def _add(self, values: list[float], value: float) -> None:
+        values.append(value)
+        del values[: -self.keep]
+
+    def observe_rows(
+        self, width: int, decode_s: float, prefill_s: float, row_tokens: int, passes: int, forward_s: float
+    ) -> None:
+        """A row-by-row call whose first block fed ``width``: ``forward_s`` is the table's time for its passes."""
+        self._add(self.samples.setdefault(width, []), decode_s / max(1, row_tokens))
+        self._add(self.prefills, prefill_s)
+        if passes:
+            self._add(self.overheads, max(0.0, (decode_s - forward_s) / passes))
+
+    def observe_greedy(self, seconds: float, row_tokens: int) -> None:
+        """A call of transformers' one-token loop (its prefill included)."""
+        prefill = statistics.median(self.prefills) if self.prefills else 0.0
+        self._add(self.samples.setdefault(1, []), max(0.0, seconds - prefill) / max(1, row_tokens))
 
     def get(self, width: int) -> float | None:
         values = self.samples.get(width)
         return statistics.median(values) if values else None
+
+    def overhead(self) -> float | None:
+        """Seconds a row-by-row pass spends outside the forward (None before a row-by-row call was timed)."""
+        return statistics.median(self.overheads) if self.overheads else None
 
 
 class WidthPolicy:
     """Chooses a block's window width (``cap``) and learns from what its passes committed (``observe``).
 
     The width is chosen at a block's first pass and kept for the block: the one of least expected
-    seconds per committed token. Before calls were timed that is the table's ``cost(rows * w) /
-    (rows * rate(w))``, after each width has been tried on ``explore`` row-passes (exploring costs
-    speed, never exactness), with a ``margin`` against one token per pass. Once a call at this batch
-    size was timed, the next one runs one token per pass (transformers' loop: AR's own cost) to time
-    that too; from then on timed widths count with their timings and the others with the table
-    scaled by how far the timed multi-token calls were off it.
+    seconds per committed token, ``(cost(rows * w) + overhead) / (rows * rate(w))``, after each width
+    has been tried on ``explore`` row-passes (exploring costs speed, never exactness). Before any call
+    at this batch size was timed the overhead is unknown and a window wider than one token must beat
+    one token per pass by ``margin``; once one was, the next call runs one token per pass
+    (transformers' loop: AR's own cost) to time that too. From then on timed widths count with their
+    timings, the others with the table plus the measured overhead per pass.
     """
 
     def __init__(
@@ -158,15 +179,18 @@ class WidthPolicy:
         untried = [w for w in candidates if self.rates.seen(w) < self.explore]
         if untried:
             return untried[0]
-        table = {w: self.cost(rows * w) / (rows * self.rates.rate(w)) for w in candidates}
+        overhead = self.times.overhead()
+        table = {w: (self.cost(rows * w) + (overhead or 0.0)) / (rows * self.rates.rate(w)) for w in candidates}
         timed = {w: t for w in candidates if (t := self.times.get(w)) is not None}
-        if not timed:
+        if overhead is None:
             return min(candidates, key=lambda w: table[w] * (1.0 if w == 1 else 1.0 + self.margin))
         if 1 not in timed:
             return 1  # the reference: what one token per pass costs here
-        wide = [timed[w] / table[w] for w in timed if w > 1]
-        scale = statistics.median(wide) if wide else 1.0 + self.margin
-        return min(candidates, key=lambda w: timed.get(w, table[w] * scale))
+        return min(candidates, key=lambda w: timed.get(w, table[w]))
+
+    def forward_seconds(self, passes: int, tokens_fed: int) -> float:
+        """The table's time for ``passes`` passes that fed ``tokens_fed`` tokens in all."""
+        return passes * self.cost(max(1, round(tokens_fed / max(1, passes)))) if passes else 0.0
 
     def cap(self, open_: torch.LongTensor, pass_index: int) -> torch.LongTensor:
         """Tokens to feed each row this pass: its open positions, at most the block's width."""
