@@ -141,7 +141,7 @@ def markdown_table(records: Sequence[dict[str, Any]]) -> str:
     )
 
 
-def plot(records: Sequence[dict[str, Any]], path: Path) -> Path:
+def plot(records: Sequence[dict[str, Any]], path: Path, title: str = "") -> Path:
     from .plots import _pyplot
 
     plt = _pyplot()
@@ -151,6 +151,9 @@ def plot(records: Sequence[dict[str, Any]], path: Path) -> Path:
         ax.plot([r["batch_size"] for r in rows], [r["speedup_vs_ar"] for r in rows], marker="o", label=name)
     ax.axhline(1.0, color="grey", lw=0.8, ls="--")
     ax.set_xscale("log", base=2)
+    sizes = sorted({r["batch_size"] for r in records})
+    ax.set_xticks(sizes, [str(b) for b in sizes])
+    ax.set_title(title, fontsize=9)
     ax.set_xlabel("batch size (observations per call)")
     ax.set_ylabel("speed-up over AR (median s/call)")
     ax.legend(fontsize=8)
@@ -214,6 +217,6 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     atomic_write_json(args.out, report)
     table = markdown_table(records)
     atomic_write_text(args.out.with_suffix(".md"), f"# {report['benchmark']}: {report['policy']}\n\n{table}")
-    plot(records, args.out.with_suffix(".png"))
+    plot(records, args.out.with_suffix(".png"), f"{report['policy']}, {report['new_tokens']} tokens per chunk")
     print(table)
     return records
