@@ -80,18 +80,25 @@ def shrink(config: Any) -> None:
             setattr(config, key, value)
     layer_types = getattr(config, "layer_types", None)
     if isinstance(layer_types, list) and layer_types and hasattr(config, "num_hidden_layers"):
+        kinds = list(dict.fromkeys(layer_types))  # keep every kind (a hybrid needs its attention layers too)
+        layers = max(config.num_hidden_layers, len(kinds))
         with contextlib.suppress(AttributeError):  # some configs derive layer_types from other fields
-            config.layer_types = (layer_types * 2)[: config.num_hidden_layers]
+            config.num_hidden_layers = layers
+            config.layer_types = (kinds * layers)[:layers]
     for value in list(vars(config).values()):
         if isinstance(value, transformers.PretrainedConfig):
             shrink(value)
 
 
 def build(model_type: str, class_name: str) -> Any:
+    cls = getattr(transformers, class_name)
     config = transformers.AutoConfig.for_model(model_type)
+    own = getattr(cls, "config_class", None)
+    if isinstance(own, type) and not isinstance(config, own):  # e.g. a text-only head of a multimodal type
+        config = own()
     shrink(config)
     torch.manual_seed(0)
-    model = getattr(transformers, class_name)(config).eval()
+    model = cls(config).eval()
     with torch.no_grad():
         for parameter in model.parameters():
             if parameter.dim() > 1:

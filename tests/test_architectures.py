@@ -1,8 +1,8 @@
 """Families beyond attention-only decoders: exact Jacobi, or a clear refusal / fallback; never a crash or a
 silent mismatch.
 
-- State-space and hybrid models (Mamba, Mamba2, FalconMamba, Jamba; Qwen3-Next, the linear/full attention
-  hybrid the Qwen3.5 family builds on): exact at horizons > 1 on transformers
+- State-space and hybrid models (Mamba, Mamba2, FalconMamba, Jamba; Qwen3-Next and Qwen3.5, linear
+  (gated delta-net) and full attention mixed): exact at horizons > 1 on transformers
   >= 5.27, whose caches record per-token recurrent states that a crop restores; refused with the reason on
   older releases, whose state-space caches cannot take a guess back.
 - Encoder-decoder models (T5, BART): exact over the decoder.
@@ -43,6 +43,10 @@ SPECS = {
                         shared_expert_intermediate_size=32, linear_num_value_heads=2, linear_num_key_heads=1,
                         linear_key_head_dim=8, linear_value_head_dim=8, linear_conv_kernel_dim=4,
                         full_attention_interval=2)),
+    "qwen3_5": ("Qwen3_5TextConfig", "Qwen3_5ForCausalLM",
+                dict(TEXT, num_hidden_layers=4, num_attention_heads=2, num_key_value_heads=1, head_dim=16,
+                     intermediate_size=64, linear_num_value_heads=2, linear_num_key_heads=1, linear_key_head_dim=8,
+                     linear_value_head_dim=8, linear_conv_kernel_dim=4, full_attention_interval=2)),
     "t5": ("T5Config", "T5ForConditionalGeneration",
            dict(vocab_size=96, d_model=32, d_kv=8, d_ff=64, num_layers=2, num_heads=2, decoder_start_token_id=0)),
     "bart": ("BartConfig", "BartForConditionalGeneration",
@@ -54,7 +58,7 @@ SPECS = {
                              intermediate_size=64, lru_width=32, attention_window_size=16,
                              block_types=["recurrent", "recurrent", "attention"])),
 }  # fmt: skip
-STATE_SPACE = ("mamba", "mamba2", "falcon_mamba", "jamba", "qwen3_next")
+STATE_SPACE = ("mamba", "mamba2", "falcon_mamba", "jamba", "qwen3_next", "qwen3_5")
 ENCODER_DECODER = ("t5", "bart")
 
 
