@@ -199,3 +199,19 @@ def test_benchmark_on_a_trained_vla_checks_exactness_and_can_fail(trained_policy
     assert variants.count("base") == variants.count("distilled") == len(records)
     assert "model_variant = distilled" in out.with_suffix(".md").read_text()
     assert (tmp_path / "speed_distilled_horizon.png").exists()
+
+
+def test_results_are_written_readable_by_others(tmp_path):
+    """Atomic writes go through mkstemp (0600); the renamed file gets the mode a plain open would give it."""
+    import os
+    import stat
+
+    from pdvla_generate.io import atomic_write_json
+
+    old = os.umask(0o022)
+    try:
+        path = atomic_write_json(tmp_path / "result.json", {"ok": True})
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644
+    assert not list(tmp_path.glob(".result.json.*")), "no temporary file is left behind"

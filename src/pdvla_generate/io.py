@@ -15,6 +15,13 @@ from typing import Any
 __all__ = ["atomic_directory", "atomic_save_figure", "atomic_write_json", "atomic_write_text", "replace_directory"]
 
 
+def _default_mode() -> int:
+    """The mode ``open`` would give a new file (mkstemp's own 0600 would hide results from everyone else)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     """Write to a temporary file in the same folder, then rename over ``path``."""
     path = Path(path)
@@ -25,6 +32,7 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
             handle.write(text)
             handle.flush()
             os.fsync(handle.fileno())
+        os.chmod(tmp, _default_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
