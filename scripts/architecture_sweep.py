@@ -124,6 +124,8 @@ def jacobi_run(model: Any, kwargs: dict[str, Any], **options: Any) -> tuple[Any,
     """Jacobi's output, or the outcome that ends the check: refused (our ValueError) or crash."""
     try:
         return model.generate(**kwargs, decoding="jacobi", **options), None
+    except Timeout:
+        raise  # the sweep's own time limit, recorded as "timeout"
     except ValueError as err:
         if "pdvla" in "".join(traceback.format_tb(err.__traceback__)):
             return None, {"result": "refused", "detail": str(err)[:200]}
