@@ -165,11 +165,22 @@ def plot(records: Sequence[dict[str, Any]], path: Path, title: str = "") -> Path
     return path
 
 
+def batch_sizes(text: str) -> list[int]:
+    """``--batches``: comma-separated positive integers."""
+    try:
+        sizes = [int(b) for b in text.split(",")]
+    except ValueError:
+        sizes = []
+    if not sizes or any(b < 1 for b in sizes):
+        raise argparse.ArgumentTypeError(f"--batches must be comma-separated positive integers, got {text!r}")
+    return sizes
+
+
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="pdvla bench batches", description=__doc__.splitlines()[0])
     p.add_argument("--policy", type=Path, default=checkpoint_path("so101_pdvla_dagger"))
     p.add_argument("--dataset", type=dataset_root, default="data/so101_bench", help="recorded LeRobotDataset")
-    p.add_argument("--batches", default="1,4,16,32,50", help="batch sizes, comma-separated")
+    p.add_argument("--batches", type=batch_sizes, default="1,4,16,32,50", help="batch sizes, comma-separated")
     p.add_argument("--calls", type=int, default=3, help="timed calls per batch size and decoder")
     p.add_argument("--learn", type=int, default=8, help='untimed batch-1 calls that let horizon="auto" try each width')
     p.add_argument("--auto-warmup", type=int, default=2, help='untimed "auto" calls per batch size after the first')
@@ -178,12 +189,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/batches_so101.json"))
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    try:
-        args.batch_sizes = [int(b) for b in args.batches.split(",")]
-    except ValueError:
-        p.error(f"--batches must be comma-separated integers, got {args.batches!r}")
-    if any(b < 1 for b in args.batch_sizes) or args.calls < 1:
-        p.error("--batches and --calls must be positive")
+    if args.calls < 1:
+        p.error("--calls must be positive")
     return args
 
 
@@ -202,7 +209,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     )
     with torch.no_grad():
         learn_s = learn(policy, observations, args.learn)
-        records = run(policy, observations, args.batch_sizes, args.calls, not args.no_progress, args.auto_warmup)
+        records = run(policy, observations, args.batches, args.calls, not args.no_progress, args.auto_warmup)
     report = {
         "benchmark": "pdvla bench batches",
         "machine": machine_info(),

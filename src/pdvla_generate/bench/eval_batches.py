@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 
 from ..io import atomic_write_json, atomic_write_text
 from ..shipped import checkpoint_path, display_path
+from .batches import batch_sizes
 from .machine import machine_info
 from .tables import markdown_rows, ratio, yes_no
 
@@ -146,7 +147,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="pdvla bench eval", description=__doc__.splitlines()[0])
     p.add_argument("--env", choices=("so101", "aloha"), default="so101")
     p.add_argument("--policy", type=Path, default=None, help="LeRobot pdvla checkpoint (default: the shipped one)")
-    p.add_argument("--batches", default="1,4,16", help="--eval.batch_size values, comma-separated")
+    p.add_argument("--batches", type=batch_sizes, default="1,4,16", help="--eval.batch_size values, comma-separated")
     p.add_argument("--episodes-per-env", type=int, default=1)
     p.add_argument("--episode-length", type=int, default=None, help="steps per episode (default: the env's)")
     p.add_argument("--image-size", type=int, default=None, help="SO-101 camera size (default: the env's)")
@@ -155,12 +156,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=None, help="default: benchmarks/results/eval_batches_<env>.json")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    try:
-        args.batch_sizes = [int(b) for b in args.batches.split(",")]
-    except ValueError:
-        p.error(f"--batches must be comma-separated integers, got {args.batches!r}")
-    if any(b < 1 for b in args.batch_sizes) or args.repeats < 1 or args.episodes_per_env < 1:
-        p.error("--batches, --repeats and --episodes-per-env must be positive")
+    if args.repeats < 1 or args.episodes_per_env < 1:
+        p.error("--repeats and --episodes-per-env must be positive")
     args.policy = args.policy or checkpoint_path(f"{args.env}_pdvla")
     args.out = args.out or Path(f"benchmarks/results/eval_batches_{args.env}.json")
     return args
@@ -179,9 +176,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     if args.image_size is not None and args.env == "so101":
         env_cfg = dataclasses.replace(env_cfg, image_size=args.image_size)
     policy = PDVLAPolicy.from_pretrained(str(args.policy))
-    records = run(
-        policy, env_cfg, args.batch_sizes, args.episodes_per_env, args.repeats, args.seed, not args.no_progress
-    )
+    records = run(policy, env_cfg, args.batches, args.episodes_per_env, args.repeats, args.seed, not args.no_progress)
     report = {
         "benchmark": "pdvla bench eval (lerobot-eval's eval_policy)",
         "machine": machine_info(),
