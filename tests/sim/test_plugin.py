@@ -79,6 +79,11 @@ def test_lerobot_train_then_lerobot_eval(so101_dataset, tmp_path):
           f"--output_dir={tmp_path / 'eval'}"], tmp_path)  # fmt: skip
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1 and info["overall"]["pc_success"] == 0.0
+    _run([str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=so101_pdvla", "--env.image_size=32",
+          "--env.episode_length=6", "--eval.n_episodes=2", "--eval.batch_size=2", "--policy.device=cpu",
+          "--policy.horizon_auto=true", f"--output_dir={tmp_path / 'eval_batch'}"], tmp_path)  # fmt: skip
+    batched = json.loads((tmp_path / "eval_batch" / "eval_info.json").read_text())
+    assert batched["overall"]["n_episodes"] == 2  # two vectorised envs, the batch decoded with horizon="auto"
 
 
 def _observation(dataset, index: int) -> dict:
