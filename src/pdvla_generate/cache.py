@@ -14,7 +14,15 @@ from typing import Any
 
 import torch
 
-__all__ = ["CacheRollbackError", "cache_length", "is_legacy", "prepare_for_rollback", "rollback"]
+__all__ = [
+    "CacheRollbackError",
+    "cache_length",
+    "holds_recurrent_state",
+    "is_legacy",
+    "is_sliding",
+    "prepare_for_rollback",
+    "rollback",
+]
 
 
 class CacheRollbackError(ValueError):
@@ -35,11 +43,13 @@ def _is_recurrent(layer: Any) -> bool:
     return getattr(layer, "record_past", False) and hasattr(layer, "recurrent_states_history")
 
 
-def _holds_recurrent_state(layer: Any) -> bool:
+def holds_recurrent_state(layer: Any) -> bool:
+    """A linear-attention / state-space layer (its conv and recurrent state summarise every past token)."""
     return hasattr(layer, "conv_states") or hasattr(layer, "recurrent_states")
 
 
-def _is_sliding(layer: Any) -> bool:
+def is_sliding(layer: Any) -> bool:
+    """A sliding-window attention layer."""
     return getattr(layer, "sliding_window", None) is not None or "Sliding" in type(layer).__name__
 
 
@@ -61,16 +71,16 @@ def prepare_for_rollback(cache: Any, max_length: int, window: int = 1) -> bool:
             cache.activate_past_recording(recurrent_states_to_keep=window)
         except TypeError:  # a release whose recording takes no window keeps no per-token recurrent states
             cache.activate_past_recording()
-            if any(_holds_recurrent_state(layer) for layer in _layers(cache)):
+            if any(holds_recurrent_state(layer) for layer in _layers(cache)):
                 return False
         return bool(getattr(cache, "is_croppable", True))
-    if any(_holds_recurrent_state(layer) for layer in _layers(cache)):
+    if any(holds_recurrent_state(layer) for layer in _layers(cache)):
         return False  # before 5.27 a linear-attention layer's crop keeps the rejected guesses in its state
     if not hasattr(cache, "crop") and "Static" not in type(cache).__name__:
         return False
     for layer in _layers(cache):
         window = getattr(layer, "sliding_window", None)
-        if _is_sliding(layer) and window is not None and max_length >= int(window):
+        if is_sliding(layer) and window is not None and max_length >= int(window):
             return False
     return True
 

@@ -27,6 +27,8 @@ __all__ = [
     "cache_key",
     "extend_kwargs",
     "forward_cache_key",
+    "forward_takes",
+    "multimodal_rope",
     "greedy_setup",
     "prefill",
     "supports_custom_generate",
@@ -50,7 +52,7 @@ def supports_custom_generate() -> bool:
 
 def forward_cache_key(module: Any) -> str:
     """The keyword ``module.forward`` takes its cache by: ``cache`` from 5.27 on, ``past_key_values`` before."""
-    return "cache" if _forward_takes(type(module), "cache") else "past_key_values"
+    return "cache" if forward_takes(type(module), "cache") else "past_key_values"
 
 
 def greedy_setup(
@@ -164,9 +166,14 @@ def window_inputs(model: Any, sequence: torch.LongTensor, k: int, past: int, mod
     model_inputs = model.prepare_inputs_for_generation(sequence, **extra, **kwargs)
     if k > 1 and not extra and getattr(model.config, "model_type", None) in PREFIX_LM_4X:
         model_inputs["attention_mask"] = causal_window_mask(kwargs.get("attention_mask"), past, k, model)
-    if "logits_to_keep" in model_inputs or _forward_takes(type(model), "logits_to_keep"):
+    if "logits_to_keep" in model_inputs or forward_takes(type(model), "logits_to_keep"):
         model_inputs["logits_to_keep"] = k
     return model_inputs
+
+
+def multimodal_rope(model: Any) -> bool:
+    """Whether the model computes its own multimodal rotary positions (``get_rope_index``, Qwen2-VL and kin)."""
+    return any(hasattr(m, "get_rope_index") for m in (model, getattr(model, "model", None)) if m is not None)
 
 
 # 4.x prefix-LM classes make the first ``k`` key columns of any multi-token forward visible to
@@ -187,5 +194,6 @@ def causal_window_mask(mask2d: torch.Tensor | None, past: int, k: int, model: An
 
 
 @cache
-def _forward_takes(cls: type, name: str) -> bool:
+def forward_takes(cls: type, name: str) -> bool:
+    """Whether ``cls.forward`` takes the keyword ``name`` (cached per class)."""
     return name in inspect.signature(cls.forward).parameters

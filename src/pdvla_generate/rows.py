@@ -18,7 +18,6 @@ sliding windows or recurrent state; :func:`per_row_reason` says why a model deco
 
 from __future__ import annotations
 
-import inspect
 from typing import Any
 
 import torch
@@ -26,8 +25,8 @@ import transformers
 from packaging.version import Version
 from transformers.generation.logits_process import LogitsProcessorList
 
-from .cache import cache_length, rollback
-from .compat import window_inputs
+from .cache import cache_length, holds_recurrent_state, is_sliding, rollback
+from .compat import forward_takes, multimodal_rope, window_inputs
 from .fixed_point import Output, accepted_length, process_window
 from .guesses import InitialGuess, Refiner
 from .stats import JacobiStats, count_fixed
@@ -93,14 +92,13 @@ def per_row_reason(model: Any, model_kwargs: dict, key: str, batch: int, past: i
         return f"a {type(cache).__name__} (rows need a dynamic cache whose rows can be dropped)"
     if any(getattr(layer, "keys", None) is None for layer in layers) or cache_length(cache) != past:
         return "a cache that does not hold the prompt (the model re-reads the whole sequence)"
-    for layer in layers:
-        if getattr(layer, "sliding_window", None) is not None or "Sliding" in type(layer).__name__:
-            return "sliding-window attention (holes in the cache would shift the window)"
-        if hasattr(layer, "conv_states") or hasattr(layer, "recurrent_states"):
-            return "recurrent state (it cannot skip the holes)"
-    if "position_ids" not in inspect.signature(type(model).forward).parameters:
+    if any(is_sliding(layer) for layer in layers):
+        return "sliding-window attention (holes in the cache would shift the window)"
+    if any(holds_recurrent_state(layer) for layer in layers):
+        return "recurrent state (it cannot skip the holes)"
+    if not forward_takes(type(model), "position_ids"):
         return f"{type(model).__name__}.forward takes no position_ids (positions would count the holes)"
-    if any(hasattr(m, "get_rope_index") for m in (model, getattr(model, "model", None)) if m is not None):
+    if multimodal_rope(model):
         return "multimodal rotary positions (get_rope_index)"
     for name in ("token_type_ids", "mm_token_type_ids"):
         if model_kwargs.get(name) is not None:

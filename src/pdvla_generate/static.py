@@ -22,12 +22,12 @@ import contextlib
 import inspect
 import weakref
 from collections.abc import Iterator, Mapping
-from functools import cache
 from typing import Any
 
 import torch
 
-from .cache import rollback
+from .cache import holds_recurrent_state, is_sliding, rollback
+from .compat import forward_takes, multimodal_rope
 from .support import UnsupportedModelError
 
 __all__ = [
@@ -122,12 +122,12 @@ def check_static(model: Any, model_kwargs: Mapping[str, Any], family_reason: str
             f"compile=True feeds decoding steps input ids, attention mask and position ids only; {name} also "
             f"needs {extra} per step. Use compile=False (the eager Jacobi path) for this model."
         )
-    if any(hasattr(m, "get_rope_index") for m in (model, getattr(model, "model", None)) if m is not None):
+    if multimodal_rope(model):
         raise ValueError(
             f"compile=True computes 1-D position ids per pass; {name} uses multimodal rotary positions "
             "(get_rope_index), which it does not reproduce. Use compile=False."
         )
-    if not _forward_takes(type(model), "position_ids"):
+    if not forward_takes(type(model), "position_ids"):
         raise ValueError(f"compile=True needs a forward that takes position_ids; {name}.forward does not")
     if getattr(model.config, "is_encoder_decoder", False):
         raise ValueError(f"compile=True supports decoder-only models; {name} is an encoder-decoder")
@@ -250,7 +250,7 @@ class StaticBlocks:
             pads = prompt - self.mask[:, :prompt].sum(-1)  # generate counts positions over real tokens only
         self.offsets = {w: torch.arange(w, device=device)[None, :] - pads[:, None] for w in self.widths}
         self.windows = {w: torch.zeros(batch, w, dtype=torch.long, device=device) for w in self.widths}
-        self.takes_cache_position = _forward_takes(type(model), "cache_position")  # 4.x writes by it
+        self.takes_cache_position = forward_takes(type(model), "cache_position")  # 4.x writes by it
         self.cudagraphs = hasattr(forward, "_torchdynamo_orig_callable") and torch.device(device).type == "cuda"
 
     def warm_up(self, sequence: torch.LongTensor, past: int) -> None:
@@ -291,13 +291,4 @@ class StaticBlocks:
 
 
 def _plain_static(layer: Any) -> bool:
-    return (
-        getattr(layer, "sliding_window", None) is None
-        and "Sliding" not in type(layer).__name__
-        and not any(hasattr(layer, name) for name in ("conv_states", "recurrent_states"))
-    )
-
-
-@cache
-def _forward_takes(cls: type, name: str) -> bool:
-    return name in inspect.signature(cls.forward).parameters
+    return not is_sliding(layer) and not holds_recurrent_state(layer)

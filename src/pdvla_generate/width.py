@@ -18,7 +18,7 @@ import statistics
 import time
 import weakref
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, cast
 
 import torch
 
@@ -213,9 +213,8 @@ def known_policy(model: Any, key: Any, horizon: int) -> WidthPolicy | None:
     cost = None if kept is None else kept["costs"].get((key, horizon))
     if cost is None:
         return None
-    return WidthPolicy(
-        cost, kept["rates"], candidate_widths(horizon), kept["times"].setdefault((key, horizon), CallTimes())
-    )
+    times = kept["times"].setdefault((key, horizon), CallTimes())
+    return WidthPolicy(cost, kept["rates"], candidate_widths(horizon), times)
 
 
 def width_policy(model: Any, key: Any, horizon: int, measure: Callable[[Sequence[int]], PassCost]) -> WidthPolicy:
@@ -224,7 +223,6 @@ def width_policy(model: Any, key: Any, horizon: int, measure: Callable[[Sequence
     fresh = (key, horizon) not in kept["costs"]
     if fresh:
         kept["costs"][(key, horizon)] = measure(candidate_widths(horizon))
-    times = kept["times"].setdefault((key, horizon), CallTimes())
-    policy = WidthPolicy(kept["costs"][(key, horizon)], kept["rates"], candidate_widths(horizon), times)
+    policy = cast(WidthPolicy, known_policy(model, key, horizon))
     policy.measured_now = fresh  # a call that measured the table is not timed: it paid for the measuring
     return policy

@@ -38,6 +38,7 @@ DECODERS: dict[str, dict[str, Any]] = {
     "jacobi_rows": {"decoding": "jacobi"},
     "jacobi_auto": {"decoding": "jacobi", "horizon": "auto"},
 }
+COMPILED_AR = {"decoding": "autoregressive", "compile": True}  # --compiled-ar: the strongest AR, per batch size
 
 
 def _call(policy: Any, group: Sequence[Observation], options: dict[str, Any]) -> tuple[np.ndarray, dict, float]:
@@ -62,30 +63,31 @@ def run(
     calls: int,
     progress: bool = True,
     auto_warmup: int = 2,
+    decoders: dict[str, dict[str, Any]] = DECODERS,
 ) -> list[dict[str, Any]]:
     """One record per (batch size, decoder); every decoder decodes the same ``calls`` batches, interleaved."""
     records = []
-    total = sum(len(DECODERS) * (calls + 1) for _ in batches)
+    total = sum(len(decoders) * (calls + 1) for _ in batches)
     bar = tqdm(total=total, desc="batches", disable=not progress)
     for batch in batches:
         groups = [[observations[(c * batch + i) % len(observations)] for i in range(batch)] for c in range(calls)]
         first = {}
-        for name, options in DECODERS.items():  # warm-up: allocation, and "auto"'s pass-cost measurement
+        for name, options in decoders.items():  # warm-up: allocation, and "auto"'s pass-cost measurement
             first[name] = _call(policy, groups[0], options)[2]
             bar.update()
         for c in range(auto_warmup):  # "auto" times a call at its table's width and one at one token per pass
-            _call(policy, groups[(c + 1) % len(groups)], DECODERS["jacobi_auto"])
-        seconds: dict[str, list[float]] = {name: [] for name in DECODERS}
-        passes: dict[str, list[int]] = {name: [] for name in DECODERS}
-        fed: dict[str, list[int]] = {name: [] for name in DECODERS}
-        widths: dict[str, list[int]] = {name: [] for name in DECODERS}
-        same = {name: True for name in DECODERS}
+            _call(policy, groups[(c + 1) % len(groups)], decoders["jacobi_auto"])
+        seconds: dict[str, list[float]] = {name: [] for name in decoders}
+        passes: dict[str, list[int]] = {name: [] for name in decoders}
+        fed: dict[str, list[int]] = {name: [] for name in decoders}
+        widths: dict[str, list[int]] = {name: [] for name in decoders}
+        same = {name: True for name in decoders}
         for c, group in enumerate(groups):
-            names = list(DECODERS)
+            names = list(decoders)
             names = names[c % len(names) :] + names[: c % len(names)]
             tokens = {}
             for name in names:
-                tokens[name], stats, took = _call(policy, group, DECODERS[name])
+                tokens[name], stats, took = _call(policy, group, decoders[name])
                 seconds[name].append(took)
                 passes[name].append(stats["forward_passes"])
                 fed[name].append(stats.get("tokens_fed", stats["batch_size"] * stats["forward_passes"]))
@@ -93,16 +95,17 @@ def run(
                 bar.update()
             for name in names:
                 same[name] &= tokens[name].shape == tokens["ar"].shape and bool((tokens[name] == tokens["ar"]).all())
-        for name in DECODERS:
+        for name in decoders:
             ratios = [a / s for a, s in zip(seconds["ar"], seconds[name])]
             records.append(
                 {
                     "batch_size": batch,
                     "decoder": name,
-                    **{k: v for k, v in DECODERS[name].items()},
+                    **{k: v for k, v in decoders[name].items()},
                     "calls": calls,
                     "median_s": statistics.median(seconds[name]),
                     "speedup_vs_ar": statistics.median(seconds["ar"]) / statistics.median(seconds[name]),
+                    **_vs_compiled_ar(seconds, name),
                     "median_per_call_ratio": statistics.median(ratios),
                     "passes_per_call": statistics.mean(passes[name]),
                     "tokens_fed_per_call": statistics.mean(fed[name]),
@@ -115,6 +118,13 @@ def run(
     for record in records:
         record["widths"] = {str(int(k)): int(v) for k, v in record["widths"].items()}
     return records
+
+
+def _vs_compiled_ar(seconds: dict[str, list[float]], name: str) -> dict[str, float]:
+    """The ratio to transformers' compiled static-cache AR, when it was measured too."""
+    if "ar_compiled" not in seconds:
+        return {}
+    return {"speedup_vs_compiled_ar": statistics.median(seconds["ar_compiled"]) / statistics.median(seconds[name])}
 
 
 HEADER = (
@@ -146,7 +156,7 @@ def plot(records: Sequence[dict[str, Any]], path: Path, title: str = "") -> Path
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.6))
-    for name in DECODERS:
+    for name in dict.fromkeys(r["decoder"] for r in records):
         rows = [r for r in records if r["decoder"] == name]
         ax.plot([r["batch_size"] for r in rows], [r["speedup_vs_ar"] for r in rows], marker="o", label=name)
     ax.axhline(1.0, color="grey", lw=0.8, ls="--")
@@ -184,6 +194,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--calls", type=int, default=3, help="timed calls per batch size and decoder")
     p.add_argument("--learn", type=int, default=8, help='untimed batch-1 calls that let horizon="auto" try each width')
     p.add_argument("--auto-warmup", type=int, default=2, help='untimed "auto" calls per batch size after the first')
+    p.add_argument(
+        "--compiled-ar", action="store_true", help="also AR on transformers' static cache with a compiled forward"
+    )
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--per-episode", type=int, default=8)
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/batches_so101.json"))
@@ -209,7 +222,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     )
     with torch.no_grad():
         learn_s = learn(policy, observations, args.learn)
-        records = run(policy, observations, args.batches, args.calls, not args.no_progress, args.auto_warmup)
+        decoders = {**DECODERS, **({"ar_compiled": COMPILED_AR} if args.compiled_ar else {})}
+        records = run(policy, observations, args.batches, args.calls, not args.no_progress, args.auto_warmup, decoders)
     report = {
         "benchmark": "pdvla bench batches",
         "machine": machine_info(),
