@@ -8,8 +8,9 @@ that follow ``sequence`` (which ends with the last token already known).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from typing import Protocol, Union
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any, Protocol, Union, runtime_checkable
 
 import torch
 
@@ -20,8 +21,10 @@ __all__ = [
     "RepeatGuess",
     "WarmStartGuess",
     "CallableGuess",
+    "PrefillGuess",
     "InitSpec",
     "make_initial_guess",
+    "prefill_hidden",
 ]
 
 
@@ -108,7 +111,51 @@ class CallableGuess:
         return out
 
 
-InitSpec = Union[str, torch.Tensor, Callable[[torch.LongTensor, int], torch.LongTensor], None]
+@runtime_checkable
+class PrefillGuess(Protocol):
+    """An init that reads what the prefill computed: the hidden state the LM head turned into the first
+    token's logits, ``[batch, hidden]`` (e.g. a learned guess head, ``guess_head.GuessHead``)."""
+
+    def from_prefill(self, hidden: torch.Tensor) -> InitialGuess: ...
+
+
+class HiddenCapture:
+    """What :func:`prefill_hidden` caught: the LM head's input at the last position of its first call."""
+
+    def __init__(self) -> None:
+        self.hidden: torch.Tensor | None = None
+
+
+@contextmanager
+def prefill_hidden(model: Any, wanted: bool) -> Iterator[HiddenCapture]:
+    """Catch the prefill's last hidden state for a :class:`PrefillGuess` (a no-op unless ``wanted``).
+
+    The hook sits on the LM head's input, which every causal LM has, and removes itself after the
+    first call, so no decoding pass (eager or compiled) ever runs with it.
+    """
+    capture = HiddenCapture()
+    head = model.get_output_embeddings() if wanted else None
+    if head is None:
+        if wanted:
+            raise ValueError(
+                f"{type(model).__name__} has no output embeddings (get_output_embeddings() is None): "
+                "a guess head reads the LM head's input, so it needs a model with an LM head"
+            )
+        yield capture
+        return
+
+    def hook(module: torch.nn.Module, args: tuple[Any, ...]) -> None:
+        capture.hidden = args[0][:, -1].detach()
+        handle.remove()
+
+    handle = head.register_forward_pre_hook(hook)
+    try:
+        yield capture
+    finally:
+        handle.remove()
+
+
+InitSpec = Union[str, torch.Tensor, PrefillGuess, Callable[[torch.LongTensor, int], torch.LongTensor], None]
 INIT_NAMES = ("random", "pad", "repeat")
 
 
@@ -120,8 +167,12 @@ def make_initial_guess(
     init_token_ids: Sequence[int] | torch.Tensor | None = None,
     generator: torch.Generator | None = None,
     seed: int | None = None,
+    hidden: torch.Tensor | None = None,
 ) -> InitialGuess:
-    """Turn the user's ``init`` into a guess strategy, validating token ids against the vocabulary."""
+    """Turn the user's ``init`` into a guess strategy, validating token ids against the vocabulary.
+
+    ``hidden``: the prefill's last hidden state, which a :class:`PrefillGuess` reads.
+    """
     if generator is None:
         generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
     if init is None or (isinstance(init, str) and init == "random"):
@@ -142,9 +193,18 @@ def make_initial_guess(
             raise ValueError(f"a warm-start init must hold token ids (integer dtype), got {init.dtype}")
         _check_ids(init, vocab_size, "init")
         return WarmStartGuess(init)
+    if isinstance(init, PrefillGuess):
+        if hidden is None:
+            raise ValueError(
+                f"init={type(init).__name__} reads the prefill's hidden state, which this decoding path does not "
+                "capture: use it through model.generate(decoding='jacobi', init=...) or VLAPolicy"
+            )
+        return init.from_prefill(hidden)
     if callable(init):
         return CallableGuess(init)
-    raise TypeError(f"init must be a name {INIT_NAMES}, a LongTensor or a callable, got {type(init).__name__}")
+    raise TypeError(
+        f"init must be a name {INIT_NAMES}, a LongTensor, a guess head or a callable, got {type(init).__name__}"
+    )
 
 
 def _check_ids(ids: torch.Tensor, vocab_size: int, what: str) -> None:

@@ -20,7 +20,7 @@ from transformers.generation.stopping_criteria import StoppingCriteriaList
 from .cache import cache_length, prepare_for_rollback, rollback
 from .compat import cache_key, extend_kwargs, output_cache, prefill, window_inputs
 from .fixed_point import Output, accepted_length, emit_first, solve_blocks
-from .guesses import InitialGuess, InitSpec, Refiner, make_initial_guess
+from .guesses import InitialGuess, InitSpec, PrefillGuess, Refiner, make_initial_guess, prefill_hidden
 from .rows import RowForward, per_row_reason, solve_rows
 from .sampling import add_sampling_noise
 from .static import (
@@ -113,7 +113,7 @@ class JacobiOptions:
         """Take the Jacobi keywords out of a generate call's ``kwargs``."""
         return cls(**{f.name: kwargs.pop(f.name) for f in fields(cls) if f.name in kwargs})
 
-    def guess(self, vocab_size: int, generation_config: Any) -> InitialGuess:
+    def guess(self, vocab_size: int, generation_config: Any, hidden: torch.Tensor | None = None) -> InitialGuess:
         return make_initial_guess(
             self.init,
             vocab_size=vocab_size,
@@ -121,6 +121,7 @@ class JacobiOptions:
             init_token_ids=self.init_token_ids,
             generator=self.generator,
             seed=self.seed,
+            hidden=hidden,
         )
 
 
@@ -213,7 +214,8 @@ def jacobi_generate(
         check_static(model, model_kwargs, family_reason)
         model_kwargs[key] = static_cache(model, input_ids.shape[0], out.max_length + stats.horizon)
     with static_failures(model, active=compiled is not None):
-        outputs, model_kwargs = prefill(model, input_ids, generation_config, model_kwargs)
+        with prefill_hidden(model, isinstance(init, PrefillGuess)) as caught:
+            outputs, model_kwargs = prefill(model, input_ids, generation_config, model_kwargs)
         model_kwargs.pop("logits_to_keep", None)
         cache = output_cache(outputs)
         model_kwargs[key] = cache if cache is not None else model_kwargs[key]
@@ -245,7 +247,10 @@ def jacobi_generate(
         if one_token:  # cheapest here: the plain one-token loop, which costs what AR's costs
             blocks, width, stats.horizon, stats.per_row = _ForwardBlocks(model, key, model_kwargs), None, 1, False
             stats.joint_reason = 'horizon="auto" chose one token per pass'
-        decode_blocks(out, blocks, options, stats, vocab_size, generation_config, logits_processor, past, cache, width)
+        decode_blocks(
+            out, blocks, options, stats, vocab_size, generation_config, logits_processor, past, cache, width,
+            hidden=caught.hidden,
+        )  # fmt: skip
         if width is not None or one_token:
             stats.widths = width.chosen if width is not None else [1] * stats.forward_passes
             if width is not None and not width.measured_now:  # a call that measured the table paid for it
@@ -336,11 +341,13 @@ def decode_blocks(
     past: int,
     cache: Any = None,
     width: WidthPolicy | None = None,
+    hidden: torch.Tensor | None = None,
 ) -> None:
     """Everything after the prefill, the same for every driver: the initial guess, the check that the
     cache can roll back (``cache``; None skips it) and the fixed-point loop at ``stats.horizon``, row
-    by row when ``blocks`` is a :class:`~pdvla_generate.rows.RowForward` (``width``: its pass widths)."""
-    guess = options.guess(vocab_size, generation_config)
+    by row when ``blocks`` is a :class:`~pdvla_generate.rows.RowForward` (``width``: its pass widths).
+    ``hidden``: the prefill's last hidden state, for an init that reads it (a guess head)."""
+    guess = options.guess(vocab_size, generation_config, hidden)
     horizon = stats.horizon
     if cache is not None:
         horizon = rollback_horizon(cache, past + out.remaining + horizon + 1, horizon, stats)

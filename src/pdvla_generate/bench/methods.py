@@ -17,7 +17,7 @@ from ..static import compiled_ar_kwargs
 
 __all__ = ["Context", "Decoder", "Greedy", "Jacobi", "PromptLookup", "Assisted", "JACOBI_INITS"]
 
-JACOBI_INITS = ("random", "pad", "repeat", "warm_start", "warm_start_extrapolate")
+JACOBI_INITS = ("random", "pad", "repeat", "warm_start", "warm_start_extrapolate", "head", "head_warm_start")
 
 
 @dataclass
@@ -26,6 +26,7 @@ class Context:
 
     action_token_ids: torch.LongTensor
     warm_starts: dict[str, torch.LongTensor] = field(default_factory=dict)  # init name -> guesses [1, m*D+1]
+    guess_head: Any = None  # the policy's guess_head.GuessHead, for init="head"
     seed: int = 0
     device: torch.device = field(default_factory=lambda: torch.device("cpu"))
 
@@ -73,8 +74,9 @@ class Jacobi:
 
     ``warm_start`` guesses the previous chunk shifted by the executed steps (``warm_start_extrapolate``:
     the new steps continue its motion); where there is no previous chunk (an episode's first call)
-    it falls back to random action tokens, as the policy does. ``refine`` (a ``guesses.Refiner``,
-    named ``refine_name``) rewrites the open guesses between passes.
+    it falls back to random action tokens, as the policy does. ``head`` guesses with the policy's guess
+    head (``head_warm_start``: the previous chunk's unexecuted steps first, the head after). ``refine``
+    (a ``guesses.Refiner``, named ``refine_name``) rewrites the open guesses between passes.
     """
 
     horizon: int
@@ -98,7 +100,12 @@ class Jacobi:
 
     def kwargs(self, context: Context) -> dict[str, Any]:
         init: Any = self.init
-        if self.init.startswith("warm_start"):
+        if self.init.startswith("head"):
+            if context.guess_head is None:
+                raise SystemExit(f"init={self.init!r} needs a guess head beside the policy: run pdvla sim train-guess")
+            tail = context.warm_starts.get(self.init)
+            init = context.guess_head if tail is None else context.guess_head.with_warm_start(tail, tail.shape[1])
+        elif self.init.startswith("warm_start"):
             init = context.warm_starts.get(self.init, "random")
         options = {
             "decoding": "jacobi",

@@ -152,6 +152,8 @@ def warm_starts(policy: VLAPolicy, previous: list[int], executed: int) -> dict[s
         chunk = shifted_chunk(actions, executed, extrapolate=extrapolate)
         ids = warm_start_ids(policy.encode_actions(chunk), fmt.chunk_size, fmt.end_token_id)
         guesses[init] = torch.as_tensor(ids, dtype=torch.long)
+    if executed < fmt.chunk_size:  # head_warm_start: only the unexecuted steps, the head guesses the rest
+        guesses["head_warm_start"] = torch.as_tensor(policy.encode_actions(actions[:, executed:]).reshape(1, -1))
     return guesses
 
 
@@ -224,7 +226,7 @@ def run(
             inputs = {k: batch[k].to(device) for k in ("input_ids", "attention_mask")}
             inputs["pixel_values"] = batch["pixel_values"].to(device=device, dtype=dtype)
             warm = warm_starts(policy, previous[1], executed) if previous and previous[0] == obs.episode else {}
-            context = Context(action_ids, warm, seed=index, device=device)
+            context = Context(action_ids, warm, policy.guess_head, seed=index, device=device)
             if index < warmup:
                 for decoder in decoders:
                     seconds = run_trial(policy, inputs, decoder, context).seconds
@@ -427,7 +429,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--variants",
         default="warm_start_extrapolate,warm_start+ngram,warm_start+extrapolate,random+ngram,random+extrapolate",
-        help="more Jacobi decoders at horizon l: init[+refiner], refiners ngram, ngram_traj, extrapolate, hold",
+        help="more Jacobi decoders at horizon l: init[+refiner], refiners ngram, ngram_traj, extrapolate, hold; "
+        "init head / head_warm_start needs a guess head beside the policy (pdvla sim train-guess)",
     )
     p.add_argument("--prompt-lookup", type=int, default=10, help="prompt_lookup_num_tokens (0 skips it)")
     p.add_argument("--episodes", type=int, default=8)

@@ -19,7 +19,7 @@ from ..vla.configuration_vla import VLAConfig
 
 __all__ = ["INITS", "REFINERS", "PDVLAConfig"]
 
-INITS = ("random", "pad", "repeat", "warm_start", "warm_start_extrapolate")
+INITS = ("random", "pad", "repeat", "warm_start", "warm_start_extrapolate", "head", "head_warm_start")
 REFINERS = ("none", "ngram")
 
 
@@ -37,7 +37,9 @@ class PDVLAConfig(PreTrainedConfig):
     init: Jacobi's initial guess: "random" action tokens (the paper), "pad", "repeat", or
     "warm_start" (the previous chunk's unexecuted actions, shifted, its last action held for the new
     steps; the first chunk uses "random"), "warm_start_extrapolate" (the new steps continue the
-    previous chunk's last motion linearly).
+    previous chunk's last motion linearly), "head" (a learned guess head read off the prefill, saved
+    beside the checkpoint as ``guess_head.json`` + ``guess_head.safetensors`` by ``pdvla sim
+    train-guess``), "head_warm_start" (the previous chunk's unexecuted steps, the head after them).
     refine: "ngram" keeps a pool of the chunks the policy decoded (kept across episodes) and guesses the
     open tokens between Jacobi passes from it (``guesses.NgramPool``); "none" keeps Jacobi's own.
     compile: decode on a static cache with a compiled forward: Jacobi's fixed-shape passes

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -21,8 +22,9 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor
 
 from ..actions import ActionNormalizer
+from ..guess_head import GuessHead, GuessHeadError
 from ..guesses import NgramPool
-from ..vla.modeling_vla import VLAPolicy, shifted_chunk
+from ..vla.modeling_vla import HEAD_INITS, VLAPolicy, shifted_chunk
 from ..vla.train_vla import TrainingCollator, VLASample, action_loss
 from .configuration_pdvla import PDVLAConfig
 
@@ -132,11 +134,16 @@ class PDVLAPolicy(PreTrainedPolicy):
         return loss, {"token_accuracy": float(accuracy)}
 
     def _warm_start(self) -> np.ndarray | None:
-        """The previous chunk shifted by the executed steps, the new steps held or extrapolated."""
-        if not self.config.init.startswith("warm_start") or self._previous is None:
+        """The previous chunk shifted by the executed steps, the new steps held or extrapolated
+        (``head_warm_start``: its unexecuted steps only, the head guesses the rest)."""
+        if "warm_start" not in self.config.init or self._previous is None:
             return None
+        executed = self.config.n_action_steps
+        if self.config.init == "head_warm_start":
+            tail = self._previous[:, executed:]
+            return tail if tail.shape[1] else None
         extrapolate = self.config.init == "warm_start_extrapolate"
-        return shifted_chunk(self._previous, self.config.n_action_steps, extrapolate=extrapolate)
+        return shifted_chunk(self._previous, executed, extrapolate=extrapolate)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
@@ -181,6 +188,27 @@ class PDVLAPolicy(PreTrainedPolicy):
     def queue_empty(self) -> bool:
         """True when the next ``select_action`` will run the model (and so needs a fresh observation)."""
         return self._ensembler is not None or not self._queue
+
+    # ---------------------------------------------------------------- the guess head beside the weights
+
+    @classmethod
+    def _load_as_safetensor(cls, model: Any, model_file: str, map_location: str, strict: bool) -> Any:
+        """LeRobot's loader, then the guess head saved beside ``model.safetensors`` (if any)."""
+        policy = super()._load_as_safetensor(model, model_file, map_location, strict)
+        folder = Path(model_file).parent
+        if GuessHead.exists(folder):
+            policy.vla.load_guess_head(folder)
+        elif policy.config.init in HEAD_INITS:
+            raise GuessHeadError(
+                f"{folder} has init={policy.config.init!r} but no guess head: train one with "
+                f"`pdvla sim train-guess --policy {folder} --dataset ...`, or pick another --policy.init"
+            )
+        return policy
+
+    def _save_pretrained(self, save_directory: Path, *args: Any, **kwargs: Any) -> None:
+        super()._save_pretrained(save_directory, *args, **kwargs)
+        if self.vla.guess_head is not None:
+            self.vla.guess_head.save(save_directory)
 
     # ---------------------------------------------------------------- from the package's own trainer
 

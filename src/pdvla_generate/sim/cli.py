@@ -1,9 +1,10 @@
-"""``pdvla sim {record,dagger,train,distill,eval,demo}``: demonstrations, training, AR-vs-Jacobi evaluation.
+"""``pdvla sim {record,dagger,train,distill,train-guess,eval,demo}``: demonstrations, training, AR-vs-Jacobi evaluation.
 
     pdvla sim record --env so101 --episodes 400 --out data/so101_pick_place
     pdvla sim dagger --policy runs/so101/lerobot --episodes 100 --out data/so101_dagger
     pdvla sim train --dataset data/so101_pick_place --out runs/so101 --steps 3000
     pdvla sim distill --policy runs/so101/lerobot --dataset data/so101_pick_place --out runs/so101_distill
+    pdvla sim train-guess --policy runs/so101/lerobot --dataset data/so101_pick_place
     pdvla sim eval --run so101=runs/so101/lerobot --run aloha=runs/aloha/lerobot --episodes 50
     pdvla sim demo          # the shipped checkpoint, a few episodes per setting, prints the table
 
@@ -219,6 +220,43 @@ def distill_command(args: argparse.Namespace) -> None:
     result = distill(vla, samples, args.out, args.steps, args.lr, args.batch_size, args.ar_weight, args.seed)
     folder = export_lerobot(result.policy, dataset, Path(args.out) / "lerobot")
     print(f"distilled in {result.time_s / 60:.1f} min; LeRobot checkpoint: {folder}")
+
+
+def train_guess_command(args: argparse.Namespace) -> None:
+    """Train a guess head on the frozen policy's own greedy chunks and save it beside the policy."""
+    from ..bench.vla import load_policy as load_vla
+    from ..guess_head import model_fingerprint
+    from ..io import atomic_write_json, atomic_write_text
+    from ..vla.train_guess_head import cached_targets, fit_guess_head, kinds_table
+    from .record import lerobot_frames, load_lerobot_dataset
+
+    kinds = [k for k in args.kinds.split(",") if k]
+    vla, state_keys, camera_keys = load_vla(args.policy)
+    samples, groups = [], []
+    for index, root in enumerate(args.dataset):
+        dataset = load_lerobot_dataset(root)
+        frames = lerobot_frames(dataset, vla.config.chunk_size, state_keys, camera_keys, every=args.every)
+        for episode, _, sample in frames:
+            samples.append(sample)
+            groups.append(index * 1_000_000 + episode)
+    if not samples:
+        raise SystemExit(f"--dataset {args.dataset} gave no frames")
+    work = args.work_dir or Path("outputs") / "train_guess" / Path(args.policy).name
+    key = {"base_model": model_fingerprint(vla.model), "datasets": [display_path(d) for d in args.dataset],
+           "every": args.every}  # fmt: skip
+    targets = cached_targets(vla, samples, groups, work / "targets.safetensors", key)
+    head, rows = fit_guess_head(
+        vla, targets, work, kinds, args.held_out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+        widths={"mlp": args.width, "decoder": args.decoder_width}, seed=args.seed, resume=not args.no_resume,
+    )  # fmt: skip
+    out = args.out or Path(args.policy)
+    head.save(out)
+    report = {"policy": display_path(args.policy), "datasets": key["datasets"], "kinds": rows,
+              "chosen": head.config.kind}  # fmt: skip
+    atomic_write_json(work / "guess_head_kinds.json", report)
+    atomic_write_text(work / "guess_head_kinds.md", kinds_table(rows))
+    print(kinds_table(rows))
+    print(f"guess head ({head.config.kind}) saved in {display_path(out)}; use it with --policy.init=head")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -438,6 +476,24 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--ar-weight", type=float, default=1.0, help="weight of the AR loss on the demonstrations")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(run_fn=distill_command)
+    p = sub.add_parser("train-guess", help=train_guess_command.__doc__)
+    p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT, help="trained policy (either folder kind)")
+    p.add_argument("--dataset", type=dataset_root, action="append", required=True,
+                   help="observations to decode greedily for labels (repeatable)")  # fmt: skip
+    p.add_argument("--out", type=Path, default=None, help="where the head goes (default: beside the policy)")
+    p.add_argument("--work-dir", type=Path, default=None,
+                   help="targets cache and resumable checkpoints (default: outputs/train_guess/<policy>)")  # fmt: skip
+    p.add_argument("--kinds", default="mlp", help="head shapes to train and compare: linear, mlp, decoder")
+    p.add_argument("--steps", type=positive_int, default=2000)
+    p.add_argument("--batch-size", type=positive_int, default=256)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--width", type=positive_int, default=512, help="hidden width of the mlp head")
+    p.add_argument("--decoder-width", type=positive_int, default=128, help="width of the decoder head")
+    p.add_argument("--every", type=positive_int, default=1, help="use every k-th frame of each episode")
+    p.add_argument("--held-out", type=float, default=0.15, help="fraction of episodes held out to compare kinds")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-resume", action="store_true", help="start over instead of resuming the work dir")
+    p.set_defaults(run_fn=train_guess_command)
     p = sub.add_parser("eval", help="closed-loop AR vs Jacobi: sim_eval.json, .md and plots")
     p.add_argument("--run", type=_run_spec, action="append", required=True, metavar="ENV=CHECKPOINT",
                    help="an env and the pdvla LeRobot checkpoint to evaluate in it (repeatable)")  # fmt: skip

@@ -15,6 +15,7 @@ import dataclasses
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,7 @@ from transformers.generation.logits_process import LogitsProcessor, LogitsProces
 from ..actions import ActionNormalizer, ActionTokenizer
 from ..api import DECODINGS, enable
 from ..chunking import ChunkFormat, check_format, parse_chunks
+from ..guess_head import GuessHead, GuessHeadError, HeadWithWarmStart
 from ..io import atomic_directory
 from ..static import compiled_ar_kwargs
 from .configuration_vla import VLAConfig
@@ -37,6 +39,7 @@ from .tokenizer_vla import VLATokenIds, build_vla_tokenizer, check_action_vocab,
 
 __all__ = [
     "ActionGrammar",
+    "HEAD_INITS",
     "VLAPolicy",
     "build_small_vla",
     "shifted_chunk",
@@ -48,6 +51,7 @@ CONFIG_NAME = "vla_config.json"
 NORMALIZER_NAME = "action_normalizer.json"
 STATE_NORMALIZER_NAME = "state_normalizer.json"
 MALFORMED_POLICIES = ("raise", "constrained")
+HEAD_INITS = ("head", "head_warm_start")
 _DEFAULT_IDS = VLATokenIds(*range(7))  # the layout build_vla_tokenizer always produces
 
 
@@ -258,10 +262,19 @@ def _counters(jacobi: Any, passes: int) -> dict[str, Any]:
     }
 
 
+def _holds_ids(warm_start: Any) -> bool:
+    """Whether a warm start is token ids (guesses per position) rather than actions."""
+    if isinstance(warm_start, torch.Tensor):
+        return not warm_start.dtype.is_floating_point
+    return np.asarray(warm_start).dtype.kind in "iu"
+
+
 def _select(value: Any, rows: list[int]) -> Any:
     """Rows of a per-sample tensor (or the value itself when it is shared by the batch)."""
     if isinstance(value, torch.Tensor) and value.dim() >= 1 and value.shape[0] > 1:
         return value[rows]
+    if isinstance(value, HeadWithWarmStart) and value.tokens is not None:
+        return value.head.with_warm_start(_select(value.tokens, rows), value.overlap)
     return value
 
 
@@ -297,6 +310,28 @@ class VLAPolicy:
         check_format(self.chunk_format, self.action_tokenizer)
         self._zero_ids = self._zero_action_ids() if config.zero_bin else None
         self.model = enable(model).eval()
+        self.guess_head: GuessHead | None = None
+
+    def attach_guess_head(self, head: GuessHead | None) -> VLAPolicy:
+        """Use ``head`` for ``init="head"`` (None detaches it); warns when it was trained on other weights."""
+        if head is not None:
+            head.check_model(self.model)
+            n_tokens = self.chunk_format.n_action_tokens + 1
+            if head.config.length != n_tokens:
+                raise GuessHeadError(
+                    f"the guess head predicts {head.config.length} tokens but this policy's chunk has {n_tokens}: "
+                    "it was trained for another chunk size; train one for this policy (pdvla sim train-guess)"
+                )
+            if not head.matches(self.model):
+                warnings.warn(
+                    "the guess head was trained on other weights than this policy's: its guesses stay safe "
+                    "(the output is still the greedy one) but may need more passes; retrain it",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+            head = head.to(self.device).eval()
+        self.guess_head = head
+        return self
 
     @classmethod
     def create(
@@ -324,6 +359,8 @@ class VLAPolicy:
 
     def to(self, *args: Any, **kwargs: Any) -> VLAPolicy:
         self.model.to(*args, **kwargs)
+        if self.guess_head is not None:
+            self.guess_head.to(self.device)
         return self
 
     # ---------------------------------------------------------------- actions <-> tokens
@@ -363,15 +400,34 @@ class VLAPolicy:
     # ---------------------------------------------------------------- decoding
 
     def _init_spec(self, init: Any, warm_start: Any, batch_size: int) -> Any:
-        """What ``generate(init=...)`` gets: a warm start as guesses per position, else ``init`` as is."""
+        """What ``generate(init=...)`` gets: the guess head, a warm start as guesses per position, else ``init``.
+
+        ``init="head_warm_start"``: the warm start's steps (the previous chunk's unexecuted actions) for
+        the overlap, the head for the steps after it.
+        """
+        if isinstance(init, str) and init in HEAD_INITS:
+            if self.guess_head is None:
+                raise ValueError(
+                    f"init={init!r} needs a guess head: train one (pdvla sim train-guess) and load it with "
+                    "the policy, or call policy.attach_guess_head(GuessHead.load(folder))"
+                )
+            if self.guess_head.token_ids.device != self.device:
+                self.guess_head.to(self.device)
+            if init == "head" or warm_start is None:
+                return self.guess_head
+            tokens = self._warm_tokens(warm_start, batch_size)
+            given = _holds_ids(warm_start)
+            steps = min(np.asarray(warm_start).shape[-2], self.config.chunk_size) if not given else 0
+            return self.guess_head.with_warm_start(tokens, tokens.shape[1] if given else steps * self.config.action_dim)
         if warm_start is None:
             return init
-        if isinstance(warm_start, torch.Tensor) and not warm_start.dtype.is_floating_point:
-            return warm_start.long()
-        arr = np.asarray(warm_start)
-        if arr.dtype.kind in "iu":
-            return torch.as_tensor(arr, dtype=torch.long)
-        arr = arr.astype(np.float64)
+        return self._warm_tokens(warm_start, batch_size)
+
+    def _warm_tokens(self, warm_start: Any, batch_size: int) -> torch.LongTensor:
+        """A warm start as guesses per generated position: token ids as given, actions binned."""
+        if _holds_ids(warm_start):
+            return torch.as_tensor(warm_start).long()
+        arr = np.asarray(warm_start).astype(np.float64)
         arr = arr[None] if arr.ndim == 2 else arr
         if arr.ndim != 3 or arr.shape[0] not in (1, batch_size) or arr.shape[2] != self.config.action_dim:
             raise ValueError(f"warm_start actions must be [k, D] or [B, k, D] with D={self.config.action_dim}")
@@ -572,6 +628,8 @@ class VLAPolicy:
         with atomic_directory(folder) as tmp:
             self.model.save_pretrained(tmp)
             self.save_assets(tmp)
+            if self.guess_head is not None:
+                self.guess_head.save(tmp)
 
     @staticmethod
     def load_assets(
@@ -593,4 +651,9 @@ class VLAPolicy:
         kwargs = {} if dtype is None else {"dtype": dtype}
         model = LlavaForConditionalGeneration.from_pretrained(str(folder), local_files_only=True, **kwargs)
         policy = cls(model, tokenizer, config, normalizer, state_normalizer)
-        return policy.to(device) if device is not None else policy
+        policy = policy.to(device) if device is not None else policy
+        return policy.load_guess_head(folder) if GuessHead.exists(folder) else policy
+
+    def load_guess_head(self, folder: str | os.PathLike[str]) -> VLAPolicy:
+        """Attach the guess head saved in ``folder`` (``guess_head.json`` + ``guess_head.safetensors``)."""
+        return self.attach_guess_head(GuessHead.load(folder, device=self.device))

@@ -53,6 +53,9 @@ __all__ = [
     "latest_checkpoint",
     "main",
     "samples_from_arrays",
+    "save_checkpoint",
+    "StepSampler",
+    "TrainState",
     "train",
 ]
 
@@ -234,7 +237,7 @@ def batch_indices(step: int, n: int, batch_size: int, seed: int) -> list[int]:
     return [_epoch_order(n, seed, p // n)[p % n] for p in positions]
 
 
-class _StepSampler(Sampler[list[int]]):
+class StepSampler(Sampler[list[int]]):
     """Batches of steps ``start .. stop - 1``; each process keeps every ``num_processes``-th index."""
 
     def __init__(self, n: int, batch_size: int, seed: int, start: int, stop: int, rank: int, world: int) -> None:
@@ -270,7 +273,7 @@ def _set_rng_state(state: dict[str, Any]) -> None:
 
 
 @dataclass
-class _TrainState:
+class TrainState:
     """Step, loss history and RNG states; saved with the checkpoint (accelerate's own RNG restore fails silently)."""
 
     step: int = 0
@@ -292,8 +295,12 @@ def latest_checkpoint(out_dir: str | Path) -> Path | None:
     return max(found)[1] if found else None
 
 
-def _save_checkpoint(accelerator: Accelerator, policy: VLAPolicy, out_dir: Path, step: int, keep: int) -> Path:
-    """Write to ``.tmp-step_N`` (same name on every process), then rename it to ``step_N``; prune old ones."""
+def save_checkpoint(
+    accelerator: Accelerator, save_assets: Callable[[Path], None], out_dir: Path, step: int, keep: int
+) -> Path:
+    """Write to ``.tmp-step_N`` (same name on every process), then rename it to ``step_N``; prune old ones.
+
+    ``save_assets(folder)`` adds what ``accelerator.save_state`` does not hold (tokenizer, configs)."""
     root = out_dir / CHECKPOINTS
     target, tmp = root / f"step_{step:08d}", root / f".tmp-step_{step:08d}"
     if accelerator.is_main_process:
@@ -302,7 +309,7 @@ def _save_checkpoint(accelerator: Accelerator, policy: VLAPolicy, out_dir: Path,
     accelerator.wait_for_everyone()
     accelerator.save_state(str(tmp))
     if accelerator.is_main_process:
-        policy.save_assets(tmp)
+        save_assets(tmp)
         replace_directory(tmp, target)
         done = sorted(p for p in root.glob("step_*") if _STEP_DIR.match(p.name))
         for old in done[: max(0, len(done) - keep)]:
@@ -402,13 +409,13 @@ def train(
         collate_fn = TrainingCollator(policy, state_noise, seed)
     elif state_noise is not None:
         raise ValueError("state_noise applies to the default collator; add the noise in your collate_fn instead")
-    state = _TrainState()
+    state = TrainState()
     # The noise generator is training state too (registered only with noise, so older checkpoints still load).
     accelerator.register_for_checkpointing(scheduler, state, *([collate_fn] if state_noise is not None else []))
     if checkpoint is not None:
         accelerator.load_state(str(checkpoint))
     start_step = state.step
-    sampler = _StepSampler(
+    sampler = StepSampler(
         len(dataset), batch_size, seed, start_step, steps, accelerator.process_index, accelerator.num_processes
     )
     loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=collate_fn)
@@ -435,7 +442,7 @@ def train(
         bar.update(1)
         bar.set_postfix(loss=f"{logs['loss']:.4f}", acc=f"{logs['accuracy']:.3f}")
         if state.step % every == 0 or state.step == steps:
-            _save_checkpoint(accelerator, policy, out_dir, state.step, keep_checkpoints)
+            save_checkpoint(accelerator, policy.save_assets, out_dir, state.step, keep_checkpoints)
         if callback is not None:
             callback(state.step, logs)
     bar.close()
