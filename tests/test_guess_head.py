@@ -10,11 +10,10 @@ import numpy as np
 import pytest
 import torch
 from helpers import ar_and_jacobi, inputs, model, same
-from test_vla import SMALL, synthetic
+from test_vla import trained  # noqa: F401  (a fixture)
 
 from pdvla_generate.guess_head import CONFIG_NAME, WEIGHTS_NAME, GuessHead, GuessHeadConfig, GuessHeadError
 from pdvla_generate.guesses import make_initial_guess, prefill_hidden
-from pdvla_generate.vla import VLAConfig
 from pdvla_generate.vla.train_guess_head import (
     GuessTargets,
     collect_targets,
@@ -22,7 +21,6 @@ from pdvla_generate.vla.train_guess_head import (
     fit_guess_head,
     train_guess_head,
 )
-from pdvla_generate.vla.train_vla import train
 
 ARCHS = ("llama", "qwen2", "gpt2", "llava")
 NEW = 12
@@ -208,11 +206,8 @@ def test_head_for_another_model_is_refused() -> None:
 
 
 @pytest.fixture(scope="module")
-def vla(tmp_path_factory: pytest.TempPathFactory):
-    config = VLAConfig(**SMALL)
-    data = synthetic(64, config)
-    out = tmp_path_factory.mktemp("vla")
-    result = train(config, data, out, steps=60, lr=5e-3, batch_size=16, warmup_steps=5, progress=False)
+def vla(trained):  # noqa: F811  test_vla's small trained policy (imported fixture, built once for this module)
+    result, data = trained
     return result.policy, data
 
 

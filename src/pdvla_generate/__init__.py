@@ -4,6 +4,7 @@ from importlib import resources
 
 from .api import DECODINGS, JacobiGenerationMixin, disable, enable, install_enable_hint, is_enabled, last_stats
 from .cache import CacheRollbackError
+from .guess_head import GuessHead, GuessHeadConfig, GuessHeadError
 from .guesses import NgramPool, StepExtrapolation, make_initial_guess
 from .jacobi import accepted_length, jacobi_generate
 from .sampling import GumbelNoise, sampling_processors
@@ -18,6 +19,9 @@ install_enable_hint()
 __all__ = [
     "DECODINGS",
     "CacheRollbackError",
+    "GuessHead",
+    "GuessHeadConfig",
+    "GuessHeadError",
     "GumbelNoise",
     "JacobiDecoderOnlyOutput",
     "JacobiGenerationMixin",
