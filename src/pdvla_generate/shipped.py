@@ -17,7 +17,7 @@ SHIPPED = {
     "so101_pdvla": "SO-101 pick-and-place, behaviour cloning: the replay benchmark's policy",
     "so101_pdvla_distilled": "so101_pdvla after consistency distillation on its own Jacobi trajectories",
     "so101_pdvla_draft": "a 132k-parameter draft of so101_pdvla for assisted generation",
-    "aloha_pdvla": "ALOHA transfer-cube, noise on the joint state in training (+ guess head)",
+    "aloha_pdvla": "ALOHA transfer-cube, noise on the joint state in training",
 }
 
 

@@ -68,11 +68,12 @@ def test_a_config_asking_for_a_missing_head_fails_clearly(so101_checkpoint: Path
         PDVLAPolicy.from_pretrained(str(folder))
 
 
-@pytest.mark.parametrize("name", ["so101_pdvla_dagger", "aloha_pdvla"])
-def test_shipped_heads_fit_their_policies(name: str) -> None:
+def test_shipped_head_fits_its_policy() -> None:
     from pdvla_generate.shipped import checkpoint_path
 
-    policy = PDVLAPolicy.from_pretrained(str(checkpoint_path(name)))
+    folder = checkpoint_path("so101_pdvla_dagger")
+    policy = PDVLAPolicy.from_pretrained(str(folder))
     head = policy.vla.guess_head
     assert head is not None and head.matches(policy.vla.model)  # trained on exactly these weights
     assert head.config.training["held_out"]["token_accuracy"] > 0.5
+    assert sum(p.stat().st_size for p in folder.iterdir()) < 5_000_000  # the package's budget per checkpoint

@@ -515,8 +515,10 @@ class VLAPolicy:
 
         decoding: "jacobi" (PD-VLA; same chunk as greedy AR) or "autoregressive". horizon: Jacobi block
         size (default: all ``m * D + 1`` tokens). init: "random" (random action tokens, the paper),
-        "pad", "repeat", or guesses per position. warm_start: the previous chunk's unexecuted actions
-        ``[B, k, D]`` (raw units) as Jacobi's initial guess; overrides ``init``. refine: a
+        "pad", "repeat", guesses per position, "head" (the attached guess head, ``attach_guess_head``)
+        or "head_warm_start" (``warm_start``'s steps for the overlap, the head for the rest).
+        warm_start: the previous chunk's unexecuted actions ``[B, k, D]`` (raw units) as Jacobi's
+        initial guess; overrides ``init`` unless that is a head init. refine: a
         ``guesses.Refiner`` for the open guesses between Jacobi passes. constrained: mask the
         logits to the action grammar (always well-formed). on_malformed: "raise" raises
         ``MalformedChunkError`` naming the row; "constrained" decodes the malformed rows again with the

@@ -91,7 +91,11 @@ def collect_targets(
     batch_size: int = 32,
     progress: bool = True,
 ) -> GuessTargets:
-    """Greedy (AR) chunks of ``samples`` and their prefill hidden states; malformed chunks are left out."""
+    """Greedy (AR) chunks of ``samples`` and their prefill hidden states.
+
+    Decoded under the action grammar: that is the plain greedy chunk wherever it is well-formed (the
+    mask then removes nothing the argmax picks) and the policy's own fallback where it is not.
+    """
     n_tokens = policy.chunk_format.n_action_tokens + 1
     groups = list(range(len(samples))) if groups is None else list(groups)
     hidden, tokens, kept = [], [], []
@@ -100,7 +104,7 @@ def collect_targets(
         states = None if rows[0].state is None else [r.state for r in rows]
         batch = policy.processor([r.images for r in rows], [r.instruction for r in rows], states)
         with prefill_hidden(policy.model, True) as caught:
-            ids, _ = policy.generate_tokens(batch, decoding="autoregressive")
+            ids, _ = policy.generate_tokens(batch, decoding="autoregressive", constrained=True)
         ids = ids.cpu()
         _, valid, _ = policy.decode_tokens(ids.numpy())
         ok = torch.as_tensor(valid) & torch.tensor(ids.shape[1] == n_tokens)
