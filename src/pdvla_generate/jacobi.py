@@ -173,7 +173,8 @@ def jacobi_generate(
 
     horizon: block size n (default: all new tokens in one block). init: "random" (uniform over
     ``init_token_ids``, default the whole vocabulary), "pad", "repeat", a LongTensor of guesses per
-    generated position (warm start) or a callable ``fn(sequence, n)``. seed / generator make the
+    generated position (warm start), a callable ``fn(sequence, n)`` or a guess head read off the
+    prefill (``guess_head.GuessHead``, any ``guesses.PrefillGuess``). seed / generator make the
     random guesses reproducible; they never change the output, only the number of passes. refine:
     a ``guesses.Refiner`` (e.g. ``NgramPool``, ``StepExtrapolation``) that rewrites the open guesses
     between passes. With ``do_sample=True`` the output is the sample AR decoding draws with the same
