@@ -287,3 +287,13 @@ def test_training_resumes_to_the_same_head(tmp_path: Path) -> None:
         torch.testing.assert_close(a, b, msg=name)
     with pytest.raises(ValueError, match="another configuration"):
         train_guess_head(Policy, targets, tmp_path / "resumed", 30, **{**options, "width": 16})
+
+
+def test_head_on_the_compiled_path() -> None:
+    """The static-cache path: the hook is gone before the first fixed-shape pass, and the head still lands."""
+    m = model("llama")
+    batch = inputs(m, seed=7, batch_size=2, padding=True)
+    hidden, answer = _answers(m, batch)
+    head = _memorise(_head(m), hidden, answer)
+    ar, jac = ar_and_jacobi(m, batch, NEW, init=head, horizon=NEW, compile={"backend": "eager"})  # traced by dynamo
+    assert same(ar, jac) and jac.jacobi.forward_passes == 1
