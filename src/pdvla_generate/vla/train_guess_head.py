@@ -202,8 +202,7 @@ def train_guess_head(
     accelerator.register_for_checkpointing(scheduler, state)
     checkpoint = latest_checkpoint(out_dir) if resume else None
     if checkpoint is not None:
-        saved = GuessHeadConfig.from_dict({**GuessHead.load(checkpoint).config.to_dict(), "training": {}})
-        if _config_dict(saved) != _config_dict(config):
+        if _config_dict(GuessHead.load(checkpoint).config) != _config_dict(config):
             raise ValueError(
                 f"{checkpoint} holds a head of another configuration or base model; pass a new --work-dir "
                 "or resume=False"
