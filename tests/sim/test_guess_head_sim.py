@@ -77,3 +77,9 @@ def test_shipped_head_fits_its_policy() -> None:
     assert head is not None and head.matches(policy.vla.model)  # trained on exactly these weights
     assert head.config.training["held_out"]["token_accuracy"] > 0.5
     assert sum(p.stat().st_size for p in folder.iterdir()) < 5_000_000  # the package's budget per checkpoint
+
+
+def test_train_guess_refuses_an_unknown_kind_before_decoding(so101_checkpoint: Path, so101_dataset: Path) -> None:
+    with pytest.raises(SystemExit, match="--kinds 'lstm'"):
+        main(["sim", "train-guess", "--policy", str(so101_checkpoint), "--dataset", str(so101_dataset),
+              "--kinds", "lstm"])  # fmt: skip

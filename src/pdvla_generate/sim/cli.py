@@ -225,12 +225,15 @@ def distill_command(args: argparse.Namespace) -> None:
 def train_guess_command(args: argparse.Namespace) -> None:
     """Train a guess head on the frozen policy's own greedy chunks and save it beside the policy."""
     from ..bench.vla import load_policy as load_vla
-    from ..guess_head import model_fingerprint
+    from ..guess_head import KINDS, model_fingerprint
     from ..io import atomic_write_json, atomic_write_text
     from ..vla.train_guess_head import cached_targets, fit_guess_head, kinds_table
     from .record import lerobot_frames, load_lerobot_dataset
 
     kinds = [k for k in args.kinds.split(",") if k]
+    unknown = [k for k in kinds if k not in KINDS]
+    if not kinds or unknown:
+        raise SystemExit(f"--kinds {args.kinds!r}: give one or more of {', '.join(KINDS)}, comma-separated")
     vla, state_keys, camera_keys = load_vla(args.policy)
     samples, groups = [], []
     for index, root in enumerate(args.dataset):
@@ -243,7 +246,7 @@ def train_guess_command(args: argparse.Namespace) -> None:
         raise SystemExit(f"--dataset {args.dataset} gave no frames")
     work = args.work_dir or Path("outputs") / "train_guess" / Path(args.policy).name
     key = {"base_model": model_fingerprint(vla.model), "datasets": [display_path(d) for d in args.dataset],
-           "every": args.every}  # fmt: skip
+           "every": args.every, "labels": "greedy under the action grammar"}  # fmt: skip
     targets = cached_targets(vla, samples, groups, work / "targets.safetensors", key)
     head, rows = fit_guess_head(
         vla, targets, work, kinds, args.held_out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
