@@ -16,4 +16,4 @@ if [ -z "$python" ]; then
   exit 1
 fi
 [ -x "$venv/bin/python" ] || "$python" -m venv "$venv"
-"$venv/bin/pip" install -q -c constraints/sim.txt -e ".[sim,test]" -e plugins/lerobot_policy_pdvla
+"$venv/bin/pip" install -q -c constraints/sim.txt -e ".[sim,test]" -e plugins/lerobot_policy_pdvla -e plugins/lerobot_robot_pdvla_sim

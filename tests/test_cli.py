@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import subprocess
 import sys
@@ -11,6 +12,7 @@ import pytest
 
 from pdvla_generate.bench import SUBCOMMANDS
 from pdvla_generate.cli import COMMANDS
+from pdvla_generate.deploy.cli import COMMANDS as DEPLOY_COMMANDS
 from pdvla_generate.shipped import SHIPPED, checkpoint_path, display_path
 
 
@@ -50,6 +52,20 @@ def test_help_lists_every_command_and_bench_subcommand():
     assert bench.returncode == 0
     assert all(f"pdvla bench {name}" in bench.stdout for name in SUBCOMMANDS)
     assert "--dataset" in bench.stdout  # the default subcommand's own options follow
+
+
+def test_deploy_help_lists_its_commands_and_refuses_unknown_ones():
+    deploy = pdvla("deploy", "--help")
+    assert deploy.returncode == 0 and all(name in deploy.stdout for name in DEPLOY_COMMANDS)
+    unknown = pdvla("deploy", "bogus")
+    assert unknown.returncode == 2 and "usage: pdvla deploy" in unknown.stderr
+
+
+@pytest.mark.skipif(importlib.util.find_spec("lerobot") is not None, reason="lerobot is installed here")
+def test_deploy_without_lerobot_says_how_to_get_it():
+    result = pdvla("deploy", "serve", "--port=8080")
+    assert result.returncode == 2 and "needs lerobot" in result.stderr and "scripts/sim_venv.sh" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_checkpoints_command_lists_existing_shipped_folders():

@@ -23,6 +23,7 @@ import pytest
 
 from pdvla_generate.bench import SUBCOMMANDS
 from pdvla_generate.cli import COMMANDS
+from pdvla_generate.deploy.cli import COMMANDS as DEPLOY_COMMANDS
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -125,7 +126,7 @@ def sim_subcommands() -> set[str]:
 
 
 def command_problems(text: str, sim: set[str]) -> list[str]:
-    """``pdvla X [Y]`` where X is not a command, or Y is not a subcommand of ``bench`` / ``sim``."""
+    """``pdvla X [Y]`` where X is not a command, or Y is not a subcommand of ``bench`` / ``sim`` / ``deploy``."""
     problems = []
     for found in COMMAND.finditer(text.replace("\\\n", " ")):
         command, sub = found["command"], found["sub"]
@@ -135,6 +136,8 @@ def command_problems(text: str, sim: set[str]) -> list[str]:
             problems.append(f"unknown bench subcommand: pdvla bench {sub}")
         elif command == "sim" and sub not in sim:
             problems.append(f"unknown or missing sim subcommand: pdvla sim {sub}")
+        elif command == "deploy" and sub not in DEPLOY_COMMANDS:
+            problems.append(f"unknown or missing deploy subcommand: pdvla deploy {sub}")
     return problems
 
 
@@ -270,12 +273,15 @@ def test_checks_catch_breakage(tmp_path: Path) -> None:
     assert run_block("raise SystemExit(3)", tmp_path).returncode == 3
     sim = {"record", "eval"}
     found = command_problems(
-        "pdvla bogus\n.venv-sim/bin/pdvla sim nope\npdvla bench nope --x\npdvla sim \\\n  eval", sim
+        "pdvla bogus\n.venv-sim/bin/pdvla sim nope\npdvla bench nope --x\npdvla sim \\\n  eval\npdvla deploy up\n"
+        "pdvla deploy serve --port=8080",
+        sim,
     )
     assert found == [
         "unknown command: pdvla bogus",
         "unknown or missing sim subcommand: pdvla sim nope",
         "unknown bench subcommand: pdvla bench nope",
+        "unknown or missing deploy subcommand: pdvla deploy up",
     ]
     assert command_problems("pip install pdvla-generate; lerobot_policy_pdvla; --policy.type=pdvla --x", sim) == []
     assert absolute_path_problems(page, '{"policy": "/work/runs/x"}') != []

@@ -1,5 +1,5 @@
-"""``pdvla`` command line: ``pdvla bench ...``, ``pdvla demo``, ``pdvla checkpoints`` and ``pdvla sim ...``
-(the last needs the robot extras)."""
+"""``pdvla`` command line: ``pdvla bench ...``, ``pdvla demo``, ``pdvla checkpoints``, ``pdvla sim ...`` and
+``pdvla deploy ...`` (the last two need the robot extras)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ COMMANDS = {
     "demo": "Jacobi against greedy generate on tiny built-in models, token for token",
     "checkpoints": "where the shipped checkpoints are installed",
     "sim": "LeRobot + MuJoCo: record, train, evaluate, the closed-loop demo (needs .venv-sim)",
+    "deploy": "LeRobot's deployment tools: the sim robot, the policy server, the benchmark (needs .venv-sim)",
 }
 
 
@@ -39,6 +40,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         from .bench import main as run
     elif command == "sim":
         from .sim.cli import main as run
+    elif command == "deploy":
+        from .deploy.cli import main as run
     elif command == "checkpoints":
         from .shipped import main as run
     else:

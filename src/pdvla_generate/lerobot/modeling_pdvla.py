@@ -87,6 +87,7 @@ class PDVLAPolicy(PreTrainedPolicy):
     def reset(self) -> None:
         self._queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
         self._previous: np.ndarray | None = None
+        self.executed_steps: int | None = None  # set by a caller that knows (the async server); else n_action_steps
         self.decode_log: list[dict[str, Any]] = []
         coeff = self.config.temporal_ensemble_coeff
         self._ensembler = None if coeff is None else ACTTemporalEnsembler(coeff, self.config.chunk_size)
@@ -114,14 +115,40 @@ class PDVLAPolicy(PreTrainedPolicy):
     def _samples(self, batch: Mapping[str, Any], actions: Tensor | None = None) -> list[VLASample]:
         """Per-row images (CHW float tensors), instruction, concatenated state and (for training) chunk."""
         size = len(batch[self.config.camera_keys[0]])
-        tasks = batch.get("task") or [self.config.instruction] * size
-        states = torch.cat([batch[k].float().reshape(size, -1) for k in self.config.state_keys], -1).cpu().numpy()
         rows = []
+        tasks, states = self._tasks(batch, size), self._states(batch, size)
         for i in range(size):
             images = [batch[k][i] for k in self.config.camera_keys]
             chunk = None if actions is None else actions[i].detach().cpu().numpy().astype(np.float64)
-            rows.append(VLASample(images, str(tasks[i]), states[i] if self.config.state_keys else None, chunk))
+            rows.append(VLASample(images, tasks[i], None if states is None else states[i], chunk))
         return rows
+
+    def _tasks(self, batch: Mapping[str, Any], size: int) -> list[str]:
+        """The batch's instructions; an empty one (``lerobot-rollout`` without ``--task``) is the policy's
+        own when it was trained on a single task."""
+        tasks = batch.get("task") or [self.config.instruction] * size
+        if isinstance(tasks, str):  # LeRobot's async server passes the client's task as one string
+            tasks = [tasks] * size
+        only = self.config.tasks[0] if len(self.config.tasks) == 1 else ""
+        return [str(task) or self.config.instruction or only for task in tasks]
+
+    def _states(self, batch: Mapping[str, Any], size: int) -> np.ndarray | None:
+        """``state_keys`` concatenated. A robot reports every float in ``observation.state`` (LeRobot's
+        robots have no environment-state key), so the concatenation may arrive already made."""
+        keys = self.config.state_keys
+        if not keys:
+            return None
+        present = [k for k in keys if k in batch]
+        if not present:
+            raise KeyError(f"the batch has none of the policy's state inputs {keys}; it has {sorted(batch)}")
+        states = torch.cat([batch[k].float().reshape(size, -1) for k in present], -1).cpu().numpy()
+        if states.shape[1] != self.config.state_dim:
+            widths = {k: int(self.config.input_features[k].shape[0]) for k in keys}
+            raise ValueError(
+                f"the state inputs {present} hold {states.shape[1]} values per row; the policy reads "
+                f"{self.config.state_dim} ({widths}, concatenated in this order)"
+            )
+        return states
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Any]]:
         """Cross-entropy on the action tokens and the end token of each chunk (noisy state in training)."""
@@ -135,21 +162,53 @@ class PDVLAPolicy(PreTrainedPolicy):
 
     def _warm_start(self) -> np.ndarray | None:
         """The previous chunk shifted by the executed steps, the new steps held or extrapolated
-        (``head_warm_start``: its unexecuted steps only, the head guesses the rest)."""
+        (``head_warm_start``: its unexecuted steps only, the head guesses the rest). The robot ran
+        ``n_action_steps`` of it when ``select_action`` drives the policy; LeRobot's async server asks for
+        a chunk sooner (its client's queue is part full) and says how many through ``executed_steps``."""
         if "warm_start" not in self.config.init or self._previous is None:
             return None
-        executed = self.config.n_action_steps
+        executed = self.config.n_action_steps if self.executed_steps is None else self.executed_steps
         if self.config.init == "head_warm_start":
             tail = self._previous[:, executed:]
             return tail if tail.shape[1] else None
         extrapolate = self.config.init == "warm_start_extrapolate"
         return shifted_chunk(self._previous, executed, extrapolate=extrapolate)
 
+    def _left_over(self, left: Tensor) -> np.ndarray | None:
+        """RTC's unexecuted actions ``[T, D]`` as the warm start (``[1, m, D]``, the last one held; the
+        head guesses past them for ``head_warm_start``). RTC pads a short left-over with zero rows."""
+        if "warm_start" not in self.config.init:
+            return None
+        rows = left.detach().float().cpu().numpy().reshape(-1, self.config.action_dim).astype(np.float64)
+        while len(rows) and not rows[-1].any():  # RTC's zero padding, not actions
+            rows = rows[:-1]
+        rows = rows[: self.config.chunk_size]
+        if not len(rows):
+            return None
+        if self.config.init == "head_warm_start":
+            return rows[None]
+        return np.concatenate([rows, np.repeat(rows[-1:], self.config.chunk_size - len(rows), 0)])[None]
+
+    def supports_rtc(self) -> bool:
+        """LeRobot's RTC engine (``lerobot-rollout --inference.type=rtc``) may drive this policy: it decodes
+        in a background thread and replaces the queue past the inference delay. RTC's guidance is for
+        denoising policies; here the unexecuted previous actions only seed the Jacobi guess, so the
+        chunk stays the greedy one."""
+        return True
+
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
-        """Action chunks ``[B, chunk_size, action_dim]`` in the dataset's units."""
+    def predict_action_chunk(
+        self,
+        batch: dict[str, Tensor],
+        inference_delay: int | None = None,
+        prev_chunk_left_over: Tensor | None = None,
+        **kwargs: Any,
+    ) -> Tensor:
+        """Action chunks ``[B, chunk_size, action_dim]`` in the dataset's units (``inference_delay`` is
+        accepted for RTC and does not change them)."""
         samples = self._samples(batch)
         init = "random" if self.config.init.startswith("warm_start") else self.config.init
+        warm_start = self._warm_start() if prev_chunk_left_over is None else self._left_over(prev_chunk_left_over)
         pool = self._refiner()
         actions, stats = self.vla.predict_action_chunks(
             [s.images for s in samples],
@@ -159,7 +218,7 @@ class PDVLAPolicy(PreTrainedPolicy):
             horizon="auto" if self.config.horizon_auto else self.config.horizon,
             per_row=self.config.per_row,
             init=init,
-            warm_start=self._warm_start(),
+            warm_start=warm_start,
             seed=self.config.seed,
             on_malformed=self.config.on_malformed,
             refine=pool,

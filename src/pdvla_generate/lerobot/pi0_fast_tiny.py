@@ -3,9 +3,13 @@
 pi0_fast's constructor downloads the PaliGemma tokenizer and the FAST action tokenizer from the Hub and
 builds a 2B-parameter PaliGemma. Here the text tokenizer is a local ``tokenizers`` word-level tokenizer of
 PaliGemma's vocabulary size (257,152, so the action-token arithmetic is the real one), the action tokenizer
-is a small DCT + BPE tokenizer with the FAST interface that pi0_fast's detokenizer reads (``bpe_tokenizer``,
-``min_token``, ``scale``), and the language and vision towers are shrunk to a few thousand parameters
-while pi0_fast builds them. As in :mod:`pdvla_generate.tiny`, ``sharpness`` rescales the attention and
+is a small DCT + BPE processor with the FAST interface that pi0_fast's detokenizer reads (``bpe_tokenizer``,
+``min_token``, ``scale``; :mod:`.processing_tiny_fast`, loaded by ``AutoProcessor`` as the real one is),
+and the language and vision towers are shrunk to a few thousand parameters while pi0_fast builds them
+(:func:`tiny_architecture`). :func:`save_tiny_pi0_fast` writes a LeRobot checkpoint (weights, config,
+processors) that ``from_pretrained`` and LeRobot's policy server load inside :func:`tiny_architecture_of`.
+
+As in :mod:`pdvla_generate.tiny`, ``sharpness`` rescales the attention and
 the tied LM head so that wrong positions or masks change the greedy tokens; ``end_bias`` makes the
 end-of-action marker "|" likely enough for the batch-wide stopping rule to be exercised.
 """
@@ -13,6 +17,7 @@ end-of-action marker "|" likely enough for the batch-wide stopping rule to be ex
 from __future__ import annotations
 
 import contextlib
+import json
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -25,16 +30,21 @@ from lerobot.policies.pi0_fast import modeling_pi0_fast
 from lerobot.policies.pi0_fast.configuration_pi0_fast import PI0FastConfig
 from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPolicy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
-from scipy.fft import dct
-from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
+from tokenizers import Tokenizer, models, pre_tokenizers
 from transformers import PreTrainedTokenizerFast
+
+from ..io import atomic_write_json
+from .processing_tiny_fast import TinyFastProcessor
 
 __all__ = [
     "IMAGE_KEY",
     "PALIGEMMA_VOCAB_SIZE",
-    "TinyFastActionTokenizer",
     "build_tiny_pi0_fast",
     "random_batch",
+    "save_action_tokenizer",
+    "save_tiny_pi0_fast",
+    "tiny_architecture",
+    "tiny_architecture_of",
     "save_text_tokenizer",
 ]
 
@@ -42,6 +52,14 @@ PALIGEMMA_VOCAB_SIZE = 257_152
 IMAGE_KEY = "observation.images.top"
 SPECIALS = ("<pad>", "<eos>", "<bos>", "<unk>")
 WORDS = ("Action", ":", "|", "Task", "State", ";", "\n", "pick", "place", "the", "cube", "up")
+
+
+def save_action_tokenizer(folder: Path, chunk_size: int, action_dim: int, seed: int = 0) -> Path:
+    """A :class:`TinyFastProcessor` fitted on random chunks, saved with its code (``AutoProcessor`` loads it)."""
+    chunks = np.random.default_rng(seed).uniform(-1, 1, size=(64, chunk_size, action_dim))
+    TinyFastProcessor.register_for_auto_class("AutoProcessor")
+    TinyFastProcessor.fit(chunks).save_pretrained(folder)
+    return folder
 
 
 def save_text_tokenizer(folder: Path) -> Path:
@@ -58,39 +76,10 @@ def save_text_tokenizer(folder: Path) -> Path:
     return folder
 
 
-class TinyFastActionTokenizer:
-    """FAST in miniature: DCT over time per dimension, scaled and rounded, then BPE over the coefficients as text."""
-
-    def __init__(self, chunks: np.ndarray, vocab_size: int = 256, scale: float = 10.0) -> None:
-        self.scale = scale
-        coefficients = self._coefficients(chunks)
-        self.min_token = int(coefficients.min())
-        span = int(coefficients.max()) - self.min_token + 1
-        trainer = trainers.BpeTrainer(
-            vocab_size=vocab_size, initial_alphabet=[chr(i) for i in range(span)], show_progress=False
-        )
-        bpe = Tokenizer(models.BPE())
-        bpe.decoder = decoders.Fuse()
-        bpe.train_from_iterator([self._text(c) for c in coefficients], trainer=trainer)
-        self.bpe_tokenizer = PreTrainedTokenizerFast(tokenizer_object=bpe, clean_up_tokenization_spaces=False)
-        self.vocab_size = len(self.bpe_tokenizer)
-
-    def _coefficients(self, chunks: np.ndarray) -> np.ndarray:
-        coefficients = dct(np.asarray(chunks, dtype=np.float64), axis=1, norm="ortho")
-        return np.round(coefficients * self.scale).astype(np.int64).reshape(len(chunks), -1)
-
-    def _text(self, coefficients: np.ndarray) -> str:
-        return "".join(chr(int(c) - self.min_token) for c in coefficients)
-
-    def __call__(self, chunks: np.ndarray) -> list[list[int]]:
-        """Action token ids of each ``[time, dim]`` chunk (coefficients outside the fitted range are clipped)."""
-        coefficients = np.maximum(self._coefficients(chunks), self.min_token)
-        return [self.bpe_tokenizer.encode(self._text(c), add_special_tokens=False) for c in coefficients]
-
-
 @contextlib.contextmanager
-def _reduced_paligemma(width: int, depth: int, image_size: int) -> Iterator[None]:
-    """While pi0_fast builds, its Gemma variant is ``width`` wide and its SigLIP tower is one tiny layer."""
+def tiny_architecture(width: int, depth: int, image_size: int) -> Iterator[None]:
+    """While pi0_fast builds (or loads), its Gemma variant is ``width`` wide and its SigLIP tower is one tiny
+    layer: LeRobot knows only the 300M and 2B variants, so a reduced one exists only inside this context."""
     heads, head_dim = 2, max(4, width // 2)
     gemma = modeling_pi0_fast.GemmaConfig(
         width=width, depth=depth, mlp_dim=2 * width, num_heads=heads, num_kv_heads=1, head_dim=head_dim
@@ -137,34 +126,38 @@ def build_tiny_pi0_fast(
     sharpness: float = 4.0,
     end_bias: float = 1.0,
     seed: int = 0,
+    image_key: str = IMAGE_KEY,
+    image_shape: tuple[int, int, int] | None = None,
+    state_dim: int | None = None,
 ) -> PI0FastPolicy:
-    """A random pi0_fast (greedy, KV cache) whose tokenizers live in ``folder``; nothing touches the Hub."""
+    """A random pi0_fast (greedy, KV cache) whose tokenizers live in ``folder``; nothing touches the Hub.
+    The camera image is ``image_shape`` (default square, ``image_size``); pi0_fast resizes it to
+    ``image_size`` itself."""
     text_tokenizer = save_text_tokenizer(Path(folder) / "paligemma_tokenizer")
-    chunks = np.random.default_rng(seed).uniform(-1, 1, size=(64, chunk_size, action_dim))
-    action_tokenizer = TinyFastActionTokenizer(chunks)
+    action_tokenizer = save_action_tokenizer(Path(folder) / "fast_tokenizer", chunk_size, action_dim, seed)
+    image_shape = image_shape or (3, image_size, image_size)
+    state_dim = action_dim if state_dim is None else state_dim
     config = PI0FastConfig(
         device="cpu",
         dtype="float32",
         chunk_size=chunk_size,
         n_action_steps=chunk_size,
-        max_state_dim=8,
-        max_action_dim=8,
+        max_state_dim=max(8, state_dim),
+        max_action_dim=max(8, action_dim),
         image_resolution=(image_size, image_size),
         tokenizer_max_length=tokenizer_max_length,
         max_decoding_steps=max_decoding_steps,
         text_tokenizer_name=str(text_tokenizer),
-        action_tokenizer_name="local-tiny-fast",
+        action_tokenizer_name=str(action_tokenizer),
         validate_action_token_prefix=False,
         input_features={
-            IMAGE_KEY: PolicyFeature(type=FeatureType.VISUAL, shape=(3, image_size, image_size)),
-            OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(action_dim,)),
+            image_key: PolicyFeature(type=FeatureType.VISUAL, shape=tuple(image_shape)),
+            OBS_STATE: PolicyFeature(type=FeatureType.STATE, shape=(state_dim,)),
         },
         output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))},
     )
     torch.manual_seed(seed)
-    processor = mock.Mock()
-    processor.from_pretrained.return_value = action_tokenizer
-    with _reduced_paligemma(width, depth, image_size), mock.patch.object(modeling_pi0_fast, "AutoProcessor", processor):
+    with tiny_architecture(width, depth, image_size):
         policy = PI0FastPolicy(config)
     _sharpen(policy, sharpness, end_bias)
     return policy.eval()
@@ -188,3 +181,42 @@ def random_batch(
         OBS_LANGUAGE_TOKENS: tokens,
         OBS_LANGUAGE_ATTENTION_MASK: masks,
     }
+
+
+ARCHITECTURE_FILE = "tiny_architecture.json"
+
+
+def save_tiny_pi0_fast(
+    policy: PI0FastPolicy, folder: Path, stats: dict[str, dict[str, Any]], width: int = 32, depth: int = 2
+) -> Path:
+    """``policy`` as a LeRobot checkpoint: weights and config, its pre/post-processors (normalising with
+    ``stats``) and the reduced sizes it was built with (``width``/``depth`` as given to the builder)."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    folder = Path(folder)
+    policy.save_pretrained(folder)
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, dataset_stats=stats)
+    preprocessor.save_pretrained(folder)
+    postprocessor.save_pretrained(folder)
+    _keep_text_tokenizer_name(folder / "policy_preprocessor.json", policy.config.text_tokenizer_name)
+    sizes = {"width": width, "depth": depth, "image_size": int(policy.config.image_resolution[0])}
+    atomic_write_json(folder / ARCHITECTURE_FILE, sizes)
+    return folder
+
+
+def _keep_text_tokenizer_name(path: Path, name: str) -> None:
+    """LeRobot 0.6's action-tokenizer step does not save ``paligemma_tokenizer_name`` (its ``get_config``
+    omits it), so a reload asks the Hub for the default PaliGemma tokenizer; write it into the saved step."""
+    pipeline = json.loads(path.read_text())
+    for step in pipeline["steps"]:
+        if step.get("registry_name") == "action_tokenizer_processor":
+            step.setdefault("config", {})["paligemma_tokenizer_name"] = name
+    atomic_write_json(path, pipeline)
+
+
+def tiny_architecture_of(folder: Path) -> contextlib.AbstractContextManager[None]:
+    """The :func:`tiny_architecture` a checkpoint of :func:`save_tiny_pi0_fast` needs to load."""
+    path = Path(folder) / ARCHITECTURE_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{folder} has no {ARCHITECTURE_FILE}: it is not a save_tiny_pi0_fast checkpoint")
+    return tiny_architecture(**json.loads(path.read_text()))

@@ -276,6 +276,14 @@ class AlohaTransfer(TaskEnv):
         image = self.physics.render(height=NATIVE_IMAGE_SIZE[0], width=NATIVE_IMAGE_SIZE[1], camera_id=CAMERA)
         return cv2.resize(image, self.image_size[::-1], interpolation=cv2.INTER_AREA)
 
+    def scene_state(self) -> np.ndarray:
+        return self.physics.data.qpos.copy()
+
+    def render_scene(self, state: np.ndarray) -> np.ndarray:
+        self.physics.data.qpos[:] = state
+        self.physics.forward()
+        return self.render_camera()
+
     def observe(self, render: bool = True) -> dict[str, Any]:
         task = self.env.unwrapped._env.task
         obs: dict[str, Any] = {"agent_pos": task.get_qpos(self.physics), "environment_state": cube_position(self)}

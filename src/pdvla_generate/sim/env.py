@@ -31,6 +31,18 @@ class TaskEnv(gym.Wrapper):
     def is_success(self, reward: float, info: dict[str, Any]) -> bool:
         raise NotImplementedError
 
+    def render_camera(self) -> np.ndarray:
+        """The camera image of the current state."""
+        raise NotImplementedError
+
+    def scene_state(self) -> np.ndarray:
+        """What the camera sees of the state (the positions), for a copy of the env to render elsewhere."""
+        raise NotImplementedError
+
+    def render_scene(self, state: np.ndarray) -> np.ndarray:
+        """The camera image of ``scene_state()`` from another copy of this env (this copy's state is lost)."""
+        raise NotImplementedError
+
     def expert_label(self) -> np.ndarray:
         """The expert's action for the current state, however the episode got there (DAgger's labels)."""
         raise NotImplementedError(f"{type(self).__name__} has no expert that labels any state; DAgger needs one")

@@ -185,6 +185,14 @@ class SO101PickPlace(TaskEnv):
     def is_success(self, reward: float, info: dict[str, Any]) -> bool:
         return bool(info.get("succeed", False))
 
+    def scene_state(self) -> np.ndarray:
+        return self.sim.data.qpos.copy()
+
+    def render_scene(self, state: np.ndarray) -> np.ndarray:
+        self.sim.data.qpos[:] = state
+        mujoco.mj_forward(self.sim.model, self.sim.data)
+        return self.render_camera()
+
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()

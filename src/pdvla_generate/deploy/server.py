@@ -1,0 +1,243 @@
+"""LeRobot's async policy server, serving pdvla and pi0_fast (with Jacobi decoding) too.
+
+``python -m lerobot.async_inference.policy_server`` accepts only the policy types in
+``lerobot.async_inference.constants.SUPPORTED_POLICIES``, and does not import LeRobot plugins. This
+launcher imports the installed plugins (which register ``pdvla`` and, with ``$PDVLA_PI0_FAST``, turn Jacobi
+on for pi0_fast), adds the two types to that list, and starts LeRobot's own server: same gRPC service,
+same arguments. Three differences:
+
+* it binds to 127.0.0.1 unless ``--host`` says otherwise. The server unpickles whatever a client sends,
+  and unpickling runs code, so it must not listen beyond the machine unless the network is trusted;
+* a warm-starting pdvla policy learns how many actions of its last chunk the robot ran (the
+  observations' timesteps say), since the client asks for a chunk before its queue runs dry;
+* an observation that does not fit the features the client announced (a missing value, a wrong image
+  shape, a non-finite number) is refused with an error that names what is wrong, and the server keeps
+  serving; so is a payload that does not unpickle.
+
+Usage: ``pdvla deploy serve --port=8080 --policy.decoding=jacobi --policy.init=warm_start --policy.refine=ngram``
+(every ``PolicyServerConfig`` argument works; ``--policy.*`` sets the decoder of every pdvla policy the
+clients ask for, which otherwise decodes as its checkpoint's ``config.json`` says).
+"""
+
+from __future__ import annotations
+
+import logging
+import pickle  # nosec: the payloads come from LeRobot's client, over loopback by default
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "DECODER_OPTIONS",
+    "DEFAULT_HOST",
+    "EXTRA_POLICIES",
+    "decoder_overrides",
+    "decoding_of",
+    "main",
+    "observation_problems",
+    "serve",
+    "server_config",
+]
+
+EXTRA_POLICIES = ("pdvla", "pi0_fast")
+DEFAULT_HOST = "127.0.0.1"
+DECODER_OPTIONS = ("decoding", "horizon", "horizon_auto", "per_row", "init", "refine", "compile", "seed",
+                   "on_malformed")  # fmt: skip
+
+
+def decoder_overrides(argv: Sequence[str]) -> tuple[dict[str, Any], list[str]]:
+    """Split ``--policy.<option>=<value>`` (the pdvla decoder's options, as ``lerobot-rollout`` takes them)
+    from the server's own arguments. The async client names only a checkpoint, so without these the server
+    decodes as that checkpoint's ``config.json`` says."""
+    overrides, rest = {}, []
+    for arg in argv:
+        if not arg.startswith("--policy."):
+            rest.append(arg)
+            continue
+        key, sep, text = arg[len("--policy.") :].partition("=")
+        if key not in DECODER_OPTIONS or not sep:
+            raise SystemExit(f"pdvla deploy serve: {arg!r} is not a decoder option; use --policy.<name>=<value> with "
+                             f"a name of {list(DECODER_OPTIONS)} (or PDVLA_PI0_FAST=jacobi for pi0_fast)")
+        overrides[key] = _value(text)
+    return overrides, rest
+
+
+def _value(text: str) -> Any:
+    lowered = text.strip().lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    if lowered in ("none", "null"):
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        return text.strip()
+
+
+def observation_problems(observation: Any, features: dict[str, dict]) -> list[str]:
+    """What keeps ``observation`` (a robot's raw dict) from matching LeRobot dataset ``features``."""
+    if not isinstance(observation, dict):
+        return [f"the observation is a {type(observation).__name__}, not a dict of the robot's values"]
+    problems = []
+    for key, feature in features.items():
+        if feature.get("dtype") in ("image", "video"):
+            camera = key.rsplit(".", 1)[-1]
+            image = observation.get(camera)
+            shape = tuple(feature["shape"])
+            if image is None:
+                problems.append(f"camera {camera!r} is missing")
+            elif not isinstance(image, np.ndarray) or image.shape != shape:
+                got = getattr(image, "shape", type(image).__name__)
+                problems.append(f"camera {camera!r} is {got}, the robot announced {shape}")
+            continue
+        for name in feature.get("names") or []:
+            value = observation.get(name)
+            if value is None:
+                problems.append(f"{name!r} is missing")
+            elif not isinstance(value, (int, float, np.floating, np.integer)) or not np.isfinite(value):
+                problems.append(f"{name!r} is {value!r}, not a finite number")
+    return problems
+
+
+def decoding_of(policy: Any) -> str:
+    """How a served policy decodes its action tokens: what a user checks before timing a deployment."""
+    config = getattr(policy, "config", None)
+    if getattr(config, "type", None) == "pdvla":
+        extras = [f"{key}={getattr(config, key)}" for key in ("init", "refine") if getattr(config, key, None)]
+        return f"{config.decoding} ({', '.join(extras)})" if config.decoding == "jacobi" else config.decoding
+    if getattr(config, "type", None) == "pi0_fast":
+        from ..lerobot.pi0_fast import is_jacobi_enabled
+
+        return "jacobi" if is_jacobi_enabled(policy) else "autoregressive (set PDVLA_PI0_FAST=jacobi for Jacobi)"
+    return "its own"
+
+
+def _server_class(overrides: dict[str, Any]) -> type:
+    from lerobot.async_inference.policy_server import PolicyServer
+
+    class CheckedPolicyServer(PolicyServer):
+        """LeRobot's server with observations checked against the client's announced features."""
+
+        decoder = overrides
+
+        def SendObservations(self, request_iterator: Any, context: Any) -> Any:  # noqa: N802 (gRPC's name)
+            try:
+                return super().SendObservations(request_iterator, context)
+            except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, TypeError, ValueError) as error:
+                message = f"refused an observation that is not a pickled TimedObservation: {error!r}"
+                self.logger.error(message)
+                import grpc
+
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, message)
+
+        def _enqueue_observation(self, obs: Any) -> bool:
+            raw = obs.get_observation() if hasattr(obs, "get_observation") else obs
+            if self.lerobot_features is None:
+                self.logger.error("refused an observation: no client has sent its policy instructions yet")
+                return False
+            problems = observation_problems(raw, self.lerobot_features)
+            if problems:
+                step = obs.get_timestep() if hasattr(obs, "get_timestep") else "?"
+                self.logger.error(
+                    f"refused observation #{step}: {'; '.join(problems)}. It does not match the features the "
+                    "client announced with its policy instructions; the server keeps serving."
+                )
+                return False
+            return super()._enqueue_observation(obs)
+
+        def _override_decoder(self, context: Any) -> None:
+            import dataclasses
+
+            import grpc
+
+            if getattr(self.policy.config, "type", None) != "pdvla":
+                message = (f"--policy.* decoder options apply to pdvla policies, and this client asked for "
+                           f"{self.policy.config.type}; for pi0_fast start the server with PDVLA_PI0_FAST=jacobi")
+                self.logger.error(message)
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, message)
+            try:
+                dataclasses.replace(self.policy.config, **self.decoder)  # the config's own checks, on a copy
+            except ValueError as error:
+                self.logger.error(f"the server's --policy.* options do not fit this policy: {error}")
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
+            for key, value in self.decoder.items():
+                setattr(self.policy.config, key, value)
+
+        def _predict_action_chunk(self, observation_t: Any) -> Any:
+            """LeRobot's step, after telling a warm-starting policy how many actions of its previous
+            chunk the robot has run: the client asks for the next chunk before its queue is empty."""
+            step = observation_t.get_timestep()
+            previous = getattr(self, "_previous_chunk_step", None)
+            if hasattr(self.policy, "executed_steps") and previous is not None:
+                chunk = int(getattr(self.policy.config, "chunk_size", self.actions_per_chunk))
+                self.policy.executed_steps = min(max(step - previous, 0), chunk)
+            self._previous_chunk_step = step
+            return super()._predict_action_chunk(observation_t)
+
+        def SendPolicyInstructions(self, request: Any, context: Any) -> Any:  # noqa: N802 (gRPC's name)
+            self._previous_chunk_step = None  # a new policy: no chunk of it ran yet
+            reply = super().SendPolicyInstructions(request, context)
+            if getattr(self, "policy", None) is not None and self.decoder:
+                self._override_decoder(context)
+            if getattr(self, "policy", None) is not None:
+                self.logger.info(f"serving {type(self.policy).__name__} with {decoding_of(self.policy)} decoding")
+            return reply
+
+    return CheckedPolicyServer
+
+
+def allow_policies() -> list[str]:
+    """Import LeRobot's plugins and add pdvla and pi0_fast to the server's policy list (in place)."""
+    from lerobot.async_inference import constants
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    register_third_party_plugins()
+    for name in EXTRA_POLICIES:
+        if name not in constants.SUPPORTED_POLICIES:
+            constants.SUPPORTED_POLICIES.append(name)
+    return constants.SUPPORTED_POLICIES
+
+
+def server_config(argv: Sequence[str]) -> Any:
+    """LeRobot's ``PolicyServerConfig`` from ``argv``, on 127.0.0.1 unless ``--host`` is given."""
+    import draccus
+    from lerobot.async_inference.configs import PolicyServerConfig
+
+    argv = list(argv)
+    if not any(arg.startswith("--host") for arg in argv):
+        argv.append(f"--host={DEFAULT_HOST}")
+    return draccus.parse(PolicyServerConfig, args=argv)
+
+
+def serve(argv: Sequence[str]) -> None:
+    """Parse LeRobot's ``PolicyServerConfig`` from ``argv`` and serve until interrupted."""
+    from concurrent import futures
+
+    import grpc
+    from lerobot.transport import services_pb2_grpc
+
+    overrides, argv = decoder_overrides(argv)
+    config = server_config(argv)
+    allow_policies()
+    policy_server = _server_class(overrides)(config)
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+    services_pb2_grpc.add_AsyncInferenceServicer_to_server(policy_server, server)
+    if not server.add_insecure_port(f"{config.host}:{config.port}"):
+        raise OSError(f"cannot bind {config.host}:{config.port}; is another server on that port?")
+    server.start()
+    policy_server.logger.info(f"PolicyServer (pdvla launcher) on {config.host}:{config.port}")
+    try:
+        server.wait_for_termination()
+    except KeyboardInterrupt:
+        server.stop(grace=1).wait()
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    logging.basicConfig(level=logging.INFO)
+    serve(sys.argv[1:] if argv is None else argv)
+
+
+if __name__ == "__main__":
+    main()
