@@ -62,7 +62,7 @@ def _module(name: str, *args: str) -> list[str]:
 
 def _run(command: list[str], log: Path, timeout: float = 300) -> subprocess.CompletedProcess:
     with open(log, "w") as out:
-        done = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, env=ENV, timeout=timeout)
+        done = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, env=ENV, timeout=timeout, cwd=log.parent)
     assert done.returncode == 0, log.read_text()[-3000:]
     return done
 
@@ -88,7 +88,7 @@ class Server:
         options = [f"--policy.{key}={value}" for key, value in DECODERS[decoder].items()] if decoder else []
         self.process = subprocess.Popen(
             [*base, f"--port={self.port}", "--fps=10", *options], stdout=open(log, "a"), stderr=subprocess.STDOUT,
-            env=env or ENV,
+            env=env or ENV, cwd=log.parent,  # LeRobot writes its own logs/ folder into the working directory
         )  # fmt: skip
         wait_for_port(self.port, self.process)
 
@@ -352,7 +352,7 @@ def test_client_reconnects_after_the_server_restarts_mid_episode(tmp_path):
     server = Server(log, "AR")
     client_log = open(tmp_path / "client.log", "w")
     client = subprocess.Popen(_client(server, record_dir, episode_ticks=150, realtime="true"),
-                              stdout=client_log, stderr=subprocess.STDOUT, env=ENV)  # fmt: skip
+                              stdout=client_log, stderr=subprocess.STDOUT, env=ENV, cwd=tmp_path)  # fmt: skip
     try:
         _wait_for(lambda: log.read_text().count("Action chunk #") >= 2, 120, "action chunk", client)
         server.stop(signal.SIGKILL)  # a crash, mid-episode
@@ -373,7 +373,8 @@ def test_client_stops_the_robot_when_the_server_stays_away_and_keeps_its_records
     record_dir = tmp_path / "run"
     server = Server(tmp_path / "server.log", "AR")
     command = [*_client(server, record_dir, episodes=0, episode_ticks=5), "--reconnect_timeout_s=3"]
-    client = subprocess.Popen(command, stdout=open(tmp_path / "client.log", "w"), stderr=subprocess.STDOUT, env=ENV)
+    client = subprocess.Popen(command, stdout=open(tmp_path / "client.log", "w"), stderr=subprocess.STDOUT, env=ENV,
+                              cwd=tmp_path)  # fmt: skip
     try:
         _wait_for(lambda: (record_dir / "episodes.json").exists(), 120, "finished episode", client)
         server.stop(signal.SIGKILL)

@@ -85,7 +85,7 @@ class Deployment:
 
     def logged(self, stage: str, command: list[str]) -> None:
         with open(self.record_dir / f"{stage}.log", "w") as log:
-            subprocess.run(command, check=True, stdout=log, stderr=subprocess.STDOUT, env=self.env)
+            subprocess.run(command, check=True, stdout=log, stderr=subprocess.STDOUT, env=self.env, cwd=self.record_dir)
 
 
 def free_port() -> int:
@@ -119,7 +119,8 @@ def run_async(run: Deployment) -> list[float]:
     port = free_port()
     command = _python("pdvla_generate.deploy.server", f"--port={port}", f"--fps={run.fps}", *run.decoder_args())
     with open(run.record_dir / "server.log", "w") as server_log:
-        server = subprocess.Popen(command, stdout=server_log, stderr=subprocess.STDOUT, env=run.env)
+        server = subprocess.Popen(command, stdout=server_log, stderr=subprocess.STDOUT, env=run.env,
+                                  cwd=run.record_dir)  # LeRobot's own logs/ go beside the run's records
         try:
             wait_for_port(port, server)
             run.logged("client", _python("pdvla_generate.deploy.client", *run.robot_args(),
@@ -258,10 +259,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.episode_ticks < 0:
         parser.error("--episode-ticks must be >= 0")
 
-    policy = Path(args.policy) if Path(args.policy).is_dir() else checkpoint_path(args.policy)
+    policy = (Path(args.policy) if Path(args.policy).is_dir() else checkpoint_path(args.policy)).resolve()
     config = json.loads((policy / "config.json").read_text())
     fps = SIM_SPECS[args.sim]().fps
-    work = Path(args.work_dir)
+    work = Path(args.work_dir).resolve()  # each run's processes work inside its own folder
     work.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads),
            "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
