@@ -160,6 +160,7 @@ def build_tiny_pi0_fast(
     with tiny_architecture(width, depth, image_size):
         policy = PI0FastPolicy(config)
     _sharpen(policy, sharpness, end_bias)
+    policy.tiny_architecture = {"width": width, "depth": depth, "image_size": image_size}  # for save_tiny_pi0_fast
     return policy.eval()
 
 
@@ -186,11 +187,9 @@ def random_batch(
 ARCHITECTURE_FILE = "tiny_architecture.json"
 
 
-def save_tiny_pi0_fast(
-    policy: PI0FastPolicy, folder: Path, stats: dict[str, dict[str, Any]], width: int = 32, depth: int = 2
-) -> Path:
-    """``policy`` as a LeRobot checkpoint: weights and config, its pre/post-processors (normalising with
-    ``stats``) and the reduced sizes it was built with (``width``/``depth`` as given to the builder)."""
+def save_tiny_pi0_fast(policy: PI0FastPolicy, folder: Path, stats: dict[str, dict[str, Any]]) -> Path:
+    """A :func:`build_tiny_pi0_fast` policy as a LeRobot checkpoint: weights and config, its pre/post-processors
+    (normalising with ``stats``) and the reduced sizes it was built with."""
     from lerobot.policies.factory import make_pre_post_processors
 
     folder = Path(folder)
@@ -199,8 +198,7 @@ def save_tiny_pi0_fast(
     preprocessor.save_pretrained(folder)
     postprocessor.save_pretrained(folder)
     _keep_text_tokenizer_name(folder / "policy_preprocessor.json", policy.config.text_tokenizer_name)
-    sizes = {"width": width, "depth": depth, "image_size": int(policy.config.image_resolution[0])}
-    atomic_write_json(folder / ARCHITECTURE_FILE, sizes)
+    atomic_write_json(folder / ARCHITECTURE_FILE, policy.tiny_architecture)
     return folder
 
 
