@@ -141,7 +141,8 @@ def test_robot_is_found_by_lerobot_and_reports_its_features(tmp_path):
 
 def test_robot_records_each_episode_and_ignores_actions_once_done(tmp_path):
     config = PDVLASimRobotConfig(
-        sim="so101", seed=3, episodes=2, episode_ticks=3, realtime=False, stop_when_done=False, record_dir=tmp_path
+        sim="so101", seed=3, episodes=2, episode_ticks=3, realtime=False, camera_process=True, stop_when_done=False,
+        record_dir=tmp_path,
     )
     robot = PDVLASimRobot(config)
     robot.connect()
@@ -152,6 +153,7 @@ def test_robot_records_each_episode_and_ignores_actions_once_done(tmp_path):
             robot.send_action(hold)
         assert robot.done
         robot.send_action({"x.vel": 1.0, "y.vel": 0.0, "z.vel": 0.0, "gripper.pos": 0.0})  # ignored
+        assert robot.get_observation()["front"].shape == (64, 64, 3)  # still readable
     finally:
         robot.disconnect()
     episodes = _episodes(tmp_path)
@@ -177,6 +179,9 @@ def test_realtime_clock_holds_still_on_missed_ticks_and_never_runs_ahead():
         robot.send_action(move)
         stalls = robot._episode["stalls"]
         assert stalls >= 2 and robot._episode["ticks"] == 3 + stalls + 1
+        time.sleep(0.45)  # the last ticks pass held: the episode ends inside the next send_action, which is ignored
+        robot.send_action(move)
+        assert robot.done and robot.episodes[0]["ticks"] == 8 and robot.episodes[0]["stalls"] == 8 - 4
     finally:
         robot.disconnect()
 
@@ -460,3 +465,13 @@ def test_deploy_bench_writes_its_records_from_real_runs(tmp_path):
     assert str(tmp_path) not in (out / "deployment.json").read_text()  # no absolute path of this machine
     assert "| async | Jacobi | 1 |" in (out / "deployment.md").read_text()
     assert (out / "deployment_latency.png").stat().st_size > 10_000
+
+    # a cut-off bench resumes from its partial record: nothing to run again, the same report
+    args = ["--seeds", "1", "--block", "1", "--out", str(out), "--work-dir", str(work), "--resume"]
+    _run([str(BIN / "pdvla"), "deploy", "bench", "--episode-ticks", "10", *args], tmp_path / "resume.log")
+    resumed = (tmp_path / "resume.log").read_text()
+    assert "4 runs kept" in resumed and "0 to go" in resumed
+    assert json.loads((out / "deployment.json").read_text())["runs"] == report["runs"]
+    other = subprocess.run([str(BIN / "pdvla"), "deploy", "bench", "--episode-ticks", "12", *args],
+                           capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert other.returncode != 0 and "other ['episode_ticks']" in other.stderr

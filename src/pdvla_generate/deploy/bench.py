@@ -45,6 +45,7 @@ __all__ = [
     "free_port",
     "main",
     "markdown_table",
+    "resumed_runs",
     "summarize",
     "wait_for_port",
 ]
@@ -230,6 +231,21 @@ def _command(argv: Sequence[str]) -> str:
     return " ".join(["pdvla deploy bench", *map(shown, argv)])
 
 
+SAME_BENCH = ("policy", "sim", "fps", "seeds", "block", "episode_ticks", "decoders")
+
+
+def resumed_runs(partial: Path, settings: dict[str, Any]) -> list[dict[str, Any]]:
+    """The finished runs of a cut-off bench, if it measured the same thing (else a clear error, nothing kept)."""
+    if not partial.exists():
+        return []
+    earlier = json.loads(partial.read_text())
+    differ = [key for key in SAME_BENCH if earlier["settings"].get(key) != settings[key]]
+    if differ:
+        raise SystemExit(f"--resume: {partial} was a bench with other {differ}; "
+                         "run without --resume to start again, or with the settings it had")  # fmt: skip
+    return earlier["runs"]
+
+
 def _read(path: Path, key: str) -> list:
     return json.loads(path.read_text())[key] if path.exists() else []
 
@@ -249,6 +265,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--work-dir", default="outputs/deployment", help="each run's records and logs")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process (OMP_NUM_THREADS)")
     parser.add_argument("--episode-ticks", type=int, default=0, help="end episodes after N ticks (0: the task's limit)")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the runs that a cut-off bench with the same settings finished")
     args = parser.parse_args(argv)
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     unknown = sorted(set(modes) - set(MODES))
@@ -277,7 +295,12 @@ def main(argv: Sequence[str] | None = None) -> None:
                 "episode_ticks": args.episode_ticks or None, "decoders": DECODERS,
                 "client": "LeRobot defaults (chunk_size_threshold 0.5, weighted_average)",
                 "command": _command(sys.argv[1:] if argv is None else argv)}  # fmt: skip
-    runs: list[dict[str, Any]] = []
+    partial = work / "deployment.partial.json"
+    runs = resumed_runs(partial, settings) if args.resume else []
+    done = {(r["mode"], r["decoder"], tuple(r["seeds"])) for r in runs}
+    jobs = [job for job in jobs if (job[0], job[2], tuple(job[1])) not in done]
+    if runs:
+        print(f"resuming: {len(runs)} runs kept from {display_path(str(partial))}, {len(jobs)} to go")
     for mode, block, decoder in tqdm(jobs, desc="deployment runs", unit="run"):
         record_dir = work / f"{mode}_{decoder}_{block[0]}"
         if record_dir.exists():
@@ -290,7 +313,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         if len(episodes) != len(block):
             raise RuntimeError(f"{record_dir}: {len(episodes)} of {len(block)} episodes recorded; see its logs")
         runs.append({"mode": mode, "decoder": decoder, "seeds": block, "episodes": episodes, "latency_s": latency})
-        atomic_write_json(work / "deployment.partial.json", build_report(machine, settings, modes, runs))  # so far
+        atomic_write_json(partial, build_report(machine, settings, modes, runs))  # so far
 
     report = build_report(machine, settings, modes, runs)
     out = Path(args.out)

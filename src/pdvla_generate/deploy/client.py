@@ -86,6 +86,15 @@ class RecordingClient(RobotClient):
 
         return services_pb2.PolicySetup(data=pickle.dumps(self.policy_config))
 
+    def control_loop_observation(self, task: str, verbose: bool = False) -> Any:
+        """LeRobot's, after checking that the robot still has episodes to run: the sim robot's own stop
+        (SIGINT to its process) can be lost while the main thread is inside a gRPC call."""
+        if getattr(self.robot, "done", False):
+            self.logger.info("the robot finished its episodes: stopping")
+            self.shutdown_event.set()
+            return None
+        return super().control_loop_observation(task, verbose)
+
     def receive_actions(self, verbose: bool = False) -> None:
         """LeRobot's action thread, plus the latency record and the reconnection."""
         import grpc

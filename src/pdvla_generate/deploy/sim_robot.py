@@ -153,7 +153,8 @@ class PDVLASimRobot(Robot):
         self._hold_missed_ticks()
         if self.camera is not None:
             image, age = self.camera.latest(since=self._since)
-            self._episode["frame_age_s"].append(age)
+            if not self.done:  # once done, the last episode is recorded and closed
+                self._episode["frame_age_s"].append(age)
         else:
             if "pixels" not in self._obs:  # the last step skipped the camera; render now, once
                 self._obs = self.env.observe(render=True)
@@ -174,6 +175,8 @@ class PDVLASimRobot(Robot):
         if self._t0 is None:
             self._t0 = time.perf_counter()
         self._hold_missed_ticks()
+        if self.done:  # the held ticks ended the last episode
+            return action
         if self.config.realtime:  # never ahead of the wall clock: an early action waits for its tick
             wait = self._t0 + self._tick / self.spec.fps - time.perf_counter()
             if wait > 0:
