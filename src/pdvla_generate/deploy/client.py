@@ -88,7 +88,8 @@ class RecordingClient(RobotClient):
 
     def control_loop_observation(self, task: str, verbose: bool = False) -> Any:
         """LeRobot's, after checking that the robot still has episodes to run: the sim robot's own stop
-        (SIGINT to its process) can be lost while the main thread is inside a gRPC call."""
+        (SIGINT to its process) was once seen lost in a 50-seed bench, the client then running on for
+        minutes (the cause was not pinned down), so the client does not rely on it."""
         if getattr(self.robot, "done", False):
             self.logger.info("the robot finished its episodes: stopping")
             self.shutdown_event.set()

@@ -198,7 +198,11 @@ def save_tiny_pi0_fast(policy: PI0FastPolicy, folder: Path, stats: dict[str, dic
     preprocessor.save_pretrained(folder)
     postprocessor.save_pretrained(folder)
     _keep_text_tokenizer_name(folder / "policy_preprocessor.json", policy.config.text_tokenizer_name)
-    atomic_write_json(folder / ARCHITECTURE_FILE, policy.tiny_architecture)
+    sizes = getattr(policy, "tiny_architecture", None)
+    if sizes is None:
+        raise ValueError("save_tiny_pi0_fast saves policies made by build_tiny_pi0_fast (they record their reduced "
+                         "sizes); save any other pi0_fast with its own save_pretrained")  # fmt: skip
+    atomic_write_json(folder / ARCHITECTURE_FILE, sizes)
     return folder
 
 
