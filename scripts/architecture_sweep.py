@@ -2,8 +2,9 @@
 
     .venv/bin/python scripts/architecture_sweep.py [--only mamba,llama] [--out benchmarks/results]
 
-Each class is built from its own configuration class with its sizes shrunk (a generic recipe: a class the
-recipe cannot shrink is reported as "build failed", which says nothing about Jacobi), prompted with random
+Each class is built from its own configuration class with its sizes shrunk (a generic recipe; the hybrid and
+state-space families whose layouts it cannot shrink get their own sizes in ``FAMILIES``; a class the recipe
+still cannot build is reported as "build failed", which says nothing about Jacobi), prompted with random
 text tokens, and decoded greedily and with ``decoding="jacobi"`` at horizons 1, 4 and the whole output.
 Tokens and raw logits are compared. Outcomes: exact, fallback (one token per pass with a RuntimeWarning,
 exact), refused (a ValueError from this package that names the reason), MISMATCH (a silent wrong answer:
@@ -51,12 +52,51 @@ MAPPINGS = (
 SIZES = {
     "hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
     "num_key_value_heads": 1, "head_dim": 16, "d_model": 32, "d_ff": 64, "d_kv": 16, "num_layers": 2,
-    "num_decoder_layers": 2, "encoder_layers": 1, "decoder_layers": 2, "encoder_attention_heads": 2,
+    "num_decoder_layers": 2, "encoder_layers": 2, "decoder_layers": 2, "encoder_attention_heads": 2,
     "decoder_attention_heads": 2, "encoder_ffn_dim": 64, "decoder_ffn_dim": 64, "n_embd": 32, "n_layer": 2,
     "n_head": 2, "n_inner": 64, "num_local_experts": 2, "num_experts": 2, "num_experts_per_tok": 1,
     "moe_intermediate_size": 32, "shared_expert_intermediate_size": 32, "kv_lora_rank": 16, "q_lora_rank": 16,
     "qk_rope_head_dim": 8, "qk_nope_head_dim": 8, "v_head_dim": 16, "ffn_hidden_size": 64,
-    "attention_hidden_size": 32,
+    "attention_hidden_size": 32, "rotary_dim": 8, "num_encoder_layers": 2,
+}  # fmt: skip
+_TEXT = dict(vocab_size=96, hidden_size=32, intermediate_size=64, num_attention_heads=2, num_key_value_heads=2,
+             pad_token_id=0, bos_token_id=1, eos_token_id=2)  # fmt: skip
+# a state-space layer beside an attention one, as layer_types names them (5.27 renamed "mamba" and "attention")
+_RECORDS = hasattr(getattr(transformers.cache_utils, "LinearAttentionLayer", None), "activate_past_recording")
+_HYBRID = ["linear_attention", "full_attention"] if _RECORDS else ["mamba", "attention"]
+# Families the generic recipe cannot shrink (derived layer layouts, head widths that must add up), built from
+# their configuration class with sizes that fit together, as transformers' own model testers size them.
+FAMILIES = {
+    "mamba2": dict(_TEXT, num_hidden_layers=2, state_size=8, num_heads=4, head_dim=16, n_groups=1, expand=2,
+                   chunk_size=8),
+    "jamba": dict(_TEXT, num_hidden_layers=2, attn_layer_period=2, attn_layer_offset=1, expert_layer_period=2,
+                  expert_layer_offset=1, num_experts=2, mamba_d_state=8, use_mamba_kernels=False),
+    "bamba": dict(_TEXT, num_hidden_layers=2, attn_layer_indices=[1], mamba_n_heads=4, mamba_d_head=16,
+                  mamba_d_state=8, mamba_chunk_size=8),
+    "granitemoehybrid": dict(_TEXT, num_hidden_layers=2, layer_types=_HYBRID,
+                             mamba_n_heads=4, mamba_d_head=16, mamba_d_state=8, mamba_chunk_size=8),
+    "zamba": dict(_TEXT, num_hidden_layers=6, attn_layer_period=2, attn_layer_offset=1, n_mamba_heads=2,
+                  mamba_d_state=8, use_mamba_kernels=False),
+    "zamba2": dict(_TEXT, num_hidden_layers=4, hybrid_layer_ids=[1, 3], n_mamba_heads=4, mamba_headdim=16,
+                   layers_block_type=[_HYBRID[0], "hybrid"] * 2, mamba_d_state=8,
+                   use_mamba_kernels=False),
+    "kimi_linear": dict(_TEXT, num_hidden_layers=2, layer_types=["linear_attention", "full_attention"],
+                        kv_lora_rank=16, qk_rope_head_dim=8, qk_nope_head_dim=8, v_head_dim=16, linear_head_dim=16,
+                        linear_num_heads=2, num_experts=2, num_experts_per_token=1, moe_intermediate_size=16),
+    "gemma4_text": dict(_TEXT, num_hidden_layers=2, num_key_value_heads=1, head_dim=16, sliding_window=16,
+                        layer_types=["sliding_attention", "full_attention"], vocab_size_per_layer_input=96,
+                        hidden_size_per_layer_input=8),
+    "deepseek_v2": dict(_TEXT, num_hidden_layers=2, kv_lora_rank=16, q_lora_rank=16, qk_rope_head_dim=8,
+                        qk_nope_head_dim=8, v_head_dim=16, n_routed_experts=4, num_experts_per_tok=2,
+                        moe_intermediate_size=16, first_k_dense_replace=1, n_group=1, topk_group=1),
+    "diffllama": dict(_TEXT, num_hidden_layers=2),
+    "dory": dict(_TEXT, num_hidden_layers=3, n_input_layers=1, n_recurrent_layers=1, n_output_layers=1,
+                 n_recurrent_loops=2, head_dim=16, sliding_window=8,
+                 layer_types=["sliding_attention", "full_attention", "full_attention"]),
+    "lfm2_moe": dict(_TEXT, num_hidden_layers=3, layer_types=["conv", "full_attention", "conv"], num_experts=2,
+                     num_experts_per_tok=1, moe_intermediate_size=32, num_dense_layers=1),
+    "recurrent_gemma": dict(_TEXT, num_hidden_layers=3, block_types=["recurrent", "recurrent", "attention"],
+                            lru_width=32, attention_window_size=16, num_key_value_heads=1),
 }  # fmt: skip
 NEW_TOKENS = 8
 
@@ -76,8 +116,16 @@ def classes() -> list[tuple[str, str]]:
 def shrink(config: Any) -> None:
     """Tiny sizes on the config and every sub-config (text_config, vision_config, ...)."""
     for key, value in SIZES.items():
-        if isinstance(getattr(config, key, None), int) and not isinstance(getattr(config, key), bool):
-            setattr(config, key, value)
+        unset = key in ("head_dim", "num_key_value_heads") and key in vars(config) and vars(config)[key] is None
+        if unset or isinstance(getattr(config, key, None), int) and not isinstance(getattr(config, key), bool):
+            with contextlib.suppress(AttributeError, NotImplementedError):  # derived sizes (properties)
+                setattr(config, key, value)
+    rope_parameters = getattr(config, "rope_parameters", None)
+    if "mrope_section" in getattr(config, "ignore_keys_at_rope_validation", ()) and isinstance(rope_parameters, dict):
+        # multimodal rotary sections (Qwen2-VL, GLM-4V): they must add up to the shrunk rotary half-width
+        head_dim = getattr(config, "head_dim", None) or config.hidden_size // config.num_attention_heads
+        half = int(head_dim * rope_parameters.get("partial_rotary_factor", 1.0)) // 2
+        rope_parameters["mrope_section"] = [half // 3, half // 3, half - 2 * (half // 3)]
     layer_types = getattr(config, "layer_types", None)
     if isinstance(layer_types, list) and layer_types and hasattr(config, "num_hidden_layers"):
         kinds = list(dict.fromkeys(layer_types))  # keep every kind (a hybrid needs its attention layers too)
@@ -85,6 +133,15 @@ def shrink(config: Any) -> None:
         with contextlib.suppress(AttributeError):  # some configs derive layer_types from other fields
             config.num_hidden_layers = layers
             config.layer_types = (kinds * layers)[:layers]
+    rope = getattr(config, "qk_rope_head_dim", None)
+    if isinstance(getattr(config, "kv_lora_rank", None), int) and isinstance(rope, int):
+        # multi-head latent attention (DeepSeek V2/V3 and kin): the rotary part sets head_dim, keys and values
+        # are expanded per head, so the derived widths must follow the shrunk ones
+        nope = getattr(config, "qk_nope_head_dim", 0)
+        for key, value in (("head_dim", rope), ("num_key_value_heads", config.num_attention_heads),
+                           ("qk_head_dim", rope + nope)):  # fmt: skip
+            with contextlib.suppress(AttributeError):
+                setattr(config, key, value)
     for value in list(vars(config).values()):
         if isinstance(value, transformers.PretrainedConfig):
             shrink(value)
@@ -96,7 +153,10 @@ def build(model_type: str, class_name: str) -> Any:
     own = getattr(cls, "config_class", None)
     if isinstance(own, type) and not isinstance(config, own):  # e.g. a text-only head of a multimodal type
         config = own()
-    shrink(config)
+    if model_type in FAMILIES:
+        config = type(config)(**FAMILIES[model_type])
+    else:
+        shrink(config)
     torch.manual_seed(0)
     model = cls(config).eval()
     with torch.no_grad():

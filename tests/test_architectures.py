@@ -5,6 +5,9 @@ silent mismatch.
   (gated delta-net) and full attention mixed): exact at horizons > 1 on transformers
   >= 5.27, whose caches record per-token recurrent states that a crop restores; refused with the reason on
   older releases, whose state-space caches cannot take a guess back.
+- The hybrids Bamba, GraniteMoeHybrid, Zamba2 and KimiLinear (Mamba2 or delta-rule layers beside attention):
+  the same. Zamba's Mamba layers record no per-token states: one token per pass with a warning.
+- Multi-head latent attention (DeepSeek V3): exact on every release.
 - Encoder-decoder models (T5, BART): exact over the decoder.
 - RWKV (an RNN state outside any cache): refused, saying what is missing (not "use use_cache=True").
 - RecurrentGemma (state inside its modules) and Whisper (generate post-processes into segments): refused.
@@ -26,7 +29,11 @@ RECORDS_RECURRENT_STATES = hasattr(
     getattr(transformers.cache_utils, "LinearAttentionLayer", None), "activate_past_recording"
 )
 NEW_TOKENS = 12
+# a state-space layer beside an attention one, as layer_types names them (5.27 renamed "mamba" and "attention")
+HYBRID_LAYERS = ["linear_attention", "full_attention"] if RECORDS_RECURRENT_STATES else ["mamba", "attention"]
 TEXT = dict(vocab_size=96, hidden_size=32, num_hidden_layers=2)
+HEADS = dict(num_attention_heads=2, num_key_value_heads=2, intermediate_size=64, pad_token_id=0, bos_token_id=1,
+             eos_token_id=2)  # fmt: skip
 
 SPECS = {
     "mamba": ("MambaConfig", "MambaForCausalLM", dict(TEXT, state_size=8)),
@@ -47,6 +54,27 @@ SPECS = {
                 dict(TEXT, num_hidden_layers=4, num_attention_heads=2, num_key_value_heads=1, head_dim=16,
                      intermediate_size=64, linear_num_value_heads=2, linear_num_key_heads=1, linear_key_head_dim=8,
                      linear_value_head_dim=8, linear_conv_kernel_dim=4, full_attention_interval=2)),
+    "bamba": ("BambaConfig", "BambaForCausalLM",
+              dict(TEXT, **HEADS, attn_layer_indices=[1], mamba_n_heads=4, mamba_d_head=16, mamba_d_state=8,
+                   mamba_chunk_size=8)),
+    "granitemoehybrid": ("GraniteMoeHybridConfig", "GraniteMoeHybridForCausalLM",
+                         dict(TEXT, **HEADS, layer_types=HYBRID_LAYERS, mamba_n_heads=4,
+                              mamba_d_head=16, mamba_d_state=8, mamba_chunk_size=8)),
+    "zamba2": ("Zamba2Config", "Zamba2ForCausalLM",
+               dict(TEXT, **HEADS, num_hidden_layers=4, hybrid_layer_ids=[1, 3], n_mamba_heads=4, mamba_headdim=16,
+                    layers_block_type=[HYBRID_LAYERS[0], "hybrid"] * 2, mamba_d_state=8,
+                    use_mamba_kernels=False)),
+    "kimi_linear": ("KimiLinearConfig", "KimiLinearForCausalLM",
+                    dict(TEXT, **HEADS, layer_types=["linear_attention", "full_attention"], kv_lora_rank=16,
+                         qk_rope_head_dim=8, qk_nope_head_dim=8, v_head_dim=16, linear_head_dim=16, linear_num_heads=2,
+                         num_experts=2, num_experts_per_token=1, moe_intermediate_size=16)),
+    "zamba": ("ZambaConfig", "ZambaForCausalLM",
+              dict(TEXT, **HEADS, num_hidden_layers=6, attn_layer_period=2, attn_layer_offset=1, n_mamba_heads=2,
+                   mamba_d_state=8, use_mamba_kernels=False)),
+    "deepseek_v3": ("DeepseekV3Config", "DeepseekV3ForCausalLM",
+                    dict(TEXT, **HEADS, kv_lora_rank=16, q_lora_rank=16, qk_rope_head_dim=8, qk_nope_head_dim=8,
+                         v_head_dim=16, n_routed_experts=4, num_experts_per_tok=2, moe_intermediate_size=16,
+                         first_k_dense_replace=1, n_group=1, topk_group=1)),
     "t5": ("T5Config", "T5ForConditionalGeneration",
            dict(vocab_size=96, d_model=32, d_kv=8, d_ff=64, num_layers=2, num_heads=2, decoder_start_token_id=0)),
     "bart": ("BartConfig", "BartForConditionalGeneration",
@@ -58,8 +86,10 @@ SPECS = {
                              intermediate_size=64, lru_width=32, attention_window_size=16,
                              block_types=["recurrent", "recurrent", "attention"])),
 }  # fmt: skip
-STATE_SPACE = ("mamba", "mamba2", "falcon_mamba", "jamba", "qwen3_next", "qwen3_5")
+STATE_SPACE = ("mamba", "mamba2", "falcon_mamba", "jamba", "bamba", "granitemoehybrid", "zamba2", "kimi_linear",
+               "qwen3_next", "qwen3_5")  # fmt: skip
 ENCODER_DECODER = ("t5", "bart")
+LATENT_ATTENTION = ("deepseek_v3",)  # multi-head latent attention: compressed keys and values in the cache
 
 
 def build(name: str, sharpness: float = 4.0) -> torch.nn.Module:
@@ -95,7 +125,16 @@ def assert_same(ar, jac) -> None:
         torch.testing.assert_close(j, a, rtol=1e-4, atol=1e-4)
 
 
-@pytest.fixture(scope="module", params=STATE_SPACE + ENCODER_DECODER)
+def assert_falls_back(model, ids: torch.LongTensor, reason: str, horizon: int = NEW_TOKENS, **inputs):
+    """One token per pass with a RuntimeWarning that gives ``reason``, and greedy's tokens and logits."""
+    with pytest.warns(RuntimeWarning, match=reason):
+        jac = decode(model, ids, **inputs, decoding="jacobi", horizon=horizon)
+    assert_same(decode(model, ids, **inputs), jac)
+    assert jac.jacobi.fell_back_to_autoregressive and set(jac.jacobi.accepted_per_iteration) == {1}
+    return jac
+
+
+@pytest.fixture(scope="module", params=STATE_SPACE + ENCODER_DECODER + LATENT_ATTENTION)
 def exact_family(request):
     if request.param in STATE_SPACE and not RECORDS_RECURRENT_STATES:
         pytest.skip("this release cannot roll recurrent states back (see the fallback test)")
@@ -122,6 +161,33 @@ def test_exact_when_passes_commit_several_tokens(exact_family):
         assert_same(ar, jac)
         committed_several |= max(jac.jacobi.accepted_per_iteration) > 1
     assert committed_several, f"{name}: no pass committed more than one token"
+
+
+@pytest.mark.skipif(not RECORDS_RECURRENT_STATES, reason="needs recorded recurrent states (5.27)")
+@pytest.mark.parametrize("name", ["bamba", "qwen3_5"])
+def test_a_rollback_that_keeps_the_advanced_recurrent_state_differs(monkeypatch, name):
+    """Negative control: a crop that restores the lengths and conv windows but leaves the recurrent state where
+    the rejected guesses took it changes Jacobi's logits (the exactness tests can see a stale state)."""
+    model = build(name)
+    mixin = transformers.cache_utils.LinearAttentionCacheLayerMixin
+    crop = mixin.crop
+
+    def crop_keeping_the_state(self, tokens_to_remove):
+        advanced = {i: s.clone() if torch.is_tensor(s) else s for i, s in self.recurrent_states.items()}
+        crop(self, tokens_to_remove)
+        self.recurrent_states = advanced
+
+    monkeypatch.setattr(mixin, "crop", crop_keeping_the_state)
+    differs = False
+    for ids in prompts(model):
+        ar = decode(model, ids)
+        guess = ar.sequences[:, -NEW_TOKENS:].clone()
+        guess[:, 2::3] = (guess[:, 2::3] + 1) % model.config.vocab_size
+        try:
+            assert_same(ar, decode(model, ids, decoding="jacobi", horizon=NEW_TOKENS, init=guess))
+        except AssertionError:
+            differs = True
+    assert differs
 
 
 @pytest.mark.parametrize("name", ENCODER_DECODER)
@@ -161,6 +227,61 @@ def test_state_space_without_recorded_states_falls_back_or_is_refused(name):
     assert_same(ar, jac)
 
 
+def test_zamba_decodes_one_token_per_pass_where_it_records_no_per_token_states():
+    """Zamba's Mamba layers give the cache only a window's last state: a rejected guess cannot be taken back,
+    so it decodes one token per pass (exact) with the reason; 4.57 refuses its own cache class."""
+    model = build("zamba")
+    ids = prompts(model, 1)[0]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            jac = decode(model, ids, decoding="jacobi", horizon=NEW_TOKENS)
+        except ValueError as err:  # 4.57: its own cache class, refused before any pass
+            assert not RECORDS_RECURRENT_STATES and "cannot take back rejected guesses" in str(err)
+            return
+    reason = "ZambaForCausalLM: its Mamba layers hand the cache only the last"
+    assert any(w.category is RuntimeWarning and reason in str(w.message) for w in caught)
+    assert_same(decode(model, ids), jac)
+    assert jac.jacobi.fell_back_to_autoregressive
+
+
+@pytest.mark.skipif(not RECORDS_RECURRENT_STATES, reason="the multi-token path needs recorded states (5.27)")
+def test_zamba_without_its_fallback_cannot_roll_back(monkeypatch):
+    """Without the entry, the first multi-token pass cannot restore the state: a clear error, not a crash."""
+    from pdvla_generate import support
+
+    monkeypatch.delitem(support.FALLBACK, "zamba")
+    model = build("zamba")
+    with pytest.raises(pg.CacheRollbackError, match="hand the cache only a window's last state"):
+        decode(model, prompts(model, 1)[0], decoding="jacobi", horizon=4)
+
+
+def prophetnet() -> torch.nn.Module:
+    config = transformers.ProphetNetConfig(vocab_size=96, hidden_size=32, encoder_ffn_dim=64, decoder_ffn_dim=64,
+                                           num_encoder_layers=2, num_decoder_layers=2, num_encoder_attention_heads=2,
+                                           num_decoder_attention_heads=2, ngram=2,
+                                           decoder_start_token_id=0)  # fmt: skip
+    torch.manual_seed(0)
+    return pg.enable(transformers.ProphetNetForConditionalGeneration(config).eval())
+
+
+def test_prophetnet_decodes_one_token_per_pass_with_a_warning():
+    """ProphetNet's cached forward asserts a one-token decoder window: one token per pass, exact."""
+    model = prophetnet()
+    ids = prompts(model, 1)[0]
+    assert_falls_back(model, ids, "ProphetNetForConditionalGeneration: its cached forward accepts one")
+
+
+def test_prophetnet_without_its_fallback_is_refused_not_crashed(monkeypatch):
+    """Without the entry its own assertion in a multi-token pass becomes the package's clear error."""
+    from pdvla_generate import support
+
+    monkeypatch.delitem(support.FALLBACK, "prophetnet")
+    model = prophetnet()
+    with pytest.raises(support.UnsupportedModelError, match="4-token pass of ProphetNetForConditionalGeneration"):
+        decode(model, prompts(model, 1)[0], decoding="jacobi", horizon=4)
+
+
 def test_rwkv_refusal_says_what_is_missing():
     model = build("rwkv")
     with pytest.raises(ValueError, match="needs a KV cache it can roll back") as err:
@@ -188,10 +309,7 @@ def test_fallback_family_decodes_one_token_per_pass_with_a_warning(monkeypatch):
     model = build("t5")
     monkeypatch.setitem(support.FALLBACK, "t5", "a test reason")
     ids = prompts(model, 1)[0]
-    with pytest.warns(RuntimeWarning, match="T5ForConditionalGeneration: a test reason"):
-        jac = decode(model, ids, decoding="jacobi", horizon=NEW_TOKENS)
-    assert_same(decode(model, ids), jac)
-    assert jac.jacobi.fell_back_to_autoregressive and set(jac.jacobi.accepted_per_iteration) == {1}
+    assert_falls_back(model, ids, "T5ForConditionalGeneration: a test reason")
 
 
 @pytest.mark.skipif(Version(transformers.__version__) < Version("4.57"), reason="custom_generate route")
@@ -219,11 +337,7 @@ def test_idefics_falls_back_to_one_token_per_pass_with_a_warning():
     model = pg.enable(transformers.IdeficsForVisionText2Text(config).eval())
     ids = prompts(model, 1)[0]
     image = dict(pixel_values=torch.randn(1, 1, 3, 16, 16), image_attention_mask=torch.ones(1, 6, 1, dtype=torch.long))
-    ar = decode(model, ids, **image)
-    with pytest.warns(RuntimeWarning, match="IdeficsForVisionText2Text: its gated cross-attention"):
-        jac = decode(model, ids, **image, decoding="jacobi", horizon=NEW_TOKENS)
-    assert_same(ar, jac)
-    assert jac.jacobi.fell_back_to_autoregressive
+    assert_falls_back(model, ids, "IdeficsForVisionText2Text: its gated cross-attention", **image)
 
 
 def bert(is_decoder: bool) -> torch.nn.Module:
@@ -240,10 +354,7 @@ def test_bidirectional_model_falls_back_to_one_token_per_pass():
     leak backwards, so the causality probe sends it to one token per pass (exact)."""
     model = bert(is_decoder=False)
     ids = prompts(model, 1)[0]
-    with pytest.warns(RuntimeWarning, match="attention is not causal"):
-        jac = decode(model, ids, decoding="jacobi", horizon=NEW_TOKENS)
-    assert_same(decode(model, ids), jac)
-    assert jac.jacobi.fell_back_to_autoregressive
+    assert_falls_back(model, ids, "attention is not causal")
 
 
 def test_bidirectional_model_without_the_probe_differs(monkeypatch):
@@ -279,9 +390,7 @@ def test_xlm_falls_back_to_one_token_per_pass():
     its FALLBACK entry Jacobi returns other tokens (the negative control below)."""
     model = xlm()
     ids = prompts(model, 1)[0]
-    with pytest.warns(RuntimeWarning, match="XLMWithLMHeadModel: its cached forward"):
-        jac = decode(model, ids, decoding="jacobi", horizon=4)
-    assert_same(decode(model, ids), jac)
+    assert_falls_back(model, ids, "XLMWithLMHeadModel: its cached forward", horizon=4)
 
 
 def test_xlm_without_its_fallback_differs(monkeypatch):

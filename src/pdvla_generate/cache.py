@@ -92,6 +92,19 @@ def cache_length(cache: Any) -> int:
     return int(cache.get_seq_length())
 
 
+def _check_history(layer: Any, drop: int) -> None:
+    """A recurrent layer can go back ``drop`` tokens only if its model handed the cache a state per token."""
+    initialised = getattr(layer, "is_recurrent_states_initialized", {})
+    for index, history in layer.recurrent_states_history.items():
+        if initialised.get(index) and len(history) < drop:
+            raise CacheRollbackError(
+                f"{type(layer).__name__} holds {len(history)} recorded recurrent states but must go back {drop} "
+                "tokens: the model's state-space / linear-attention layers hand the cache only a window's last "
+                "state, not one per token, so a rejected guess cannot be taken back. Use horizon=1 (exact, no "
+                "speed-up) or decoding='autoregressive'."
+            )
+
+
 def rollback(cache: Any, current: int, keep: int) -> Any:
     """Forget positions ``keep .. current-1`` of ``cache`` and return the cache.
 
@@ -125,6 +138,8 @@ def _rollback_layer(layer: Any, current: int, keep: int) -> None:
     drop = current - keep
     if hasattr(layer, "keys") and layer.keys is None:
         return  # never written: a model that keeps no cache re-reads the whole sequence (OpenAI GPT)
+    if _is_recurrent(layer) and drop:
+        _check_history(layer, drop)
     if hasattr(layer, "crop"):
         try:
             layer.crop(-drop)  # 4.x: a negative length drops tokens; 5.27: only negative counts

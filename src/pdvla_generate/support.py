@@ -43,7 +43,7 @@ def window_errors(model: Any, tokens: int) -> Iterator[None]:
     """A failure of the model's own code on a multi-token window becomes one clear error."""
     try:
         yield
-    except (RuntimeError, IndexError) as err:
+    except (RuntimeError, IndexError, AssertionError) as err:
         if tokens == 1:
             raise
         raise UnsupportedModelError(
@@ -70,9 +70,20 @@ REFUSED = {
 }
 
 FALLBACK = {
+    "zamba": (
+        "its Mamba layers hand the cache only the last recurrent state of a multi-token window, not one per "
+        "token as transformers' other state-space layers do, so a rejected guess cannot be taken back"
+    ),
+    "zaya": (
+        "its linear-attention layers hand the cache only the last recurrent state of a multi-token window, not "
+        "one per token, so a rejected guess cannot be taken back"
+    ),
     "xlm": (
         "its cached forward treats a multi-token window on a warm cache differently from one-token steps "
         "(greedy tokens differ from horizon 2 on, measured on transformers 4.57-5.27)"
+    ),
+    "prophetnet": (
+        "its cached forward accepts one decoder token at a time (it asserts that a window on a warm cache has length 1)"
     ),
     "idefics": (
         "its gated cross-attention to the image is not recomputed consistently for a multi-token window on a warm "
@@ -197,4 +208,6 @@ def _has_state_space_layers(model: Any) -> bool:
     generate builds late and that cannot roll back."""
     if "cache_params" in inspect.signature(model.forward).parameters:
         return True
+    if any(name.rsplit(".", 1)[-1] == "A_log" for name, _ in model.named_parameters()):
+        return True  # the state decay of Mamba mixers and gated delta-nets, whatever the class is called (Bamba)
     return any(word in type(m).__name__.lower() for m in model.modules() for word in ("mamba", "deltanet"))
