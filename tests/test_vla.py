@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import transformers
+from packaging.version import Version
 
 from pdvla_generate.actions import ActionNormalizer, ActionTokenizer
 from pdvla_generate.chunking import MalformedChunkError
@@ -224,6 +226,42 @@ def test_warm_start_and_inits_keep_the_output(random_policy: VLAPolicy) -> None:
     assert guess.tolist() == [[0, 1, 2, 3, 4, 5, 3, 4, 5, 9]]
 
 
+def test_qwen3_5_backbone_decodes_exactly_and_round_trips(tmp_path: Path) -> None:
+    """The hybrid language model (gated delta-net linear attention + full attention): Jacobi equals AR, a warm
+    start equal to the answer commits the whole chunk in one pass (its recurrent state rolled back to the
+    committed tokens), and the backbone survives save/load. Before 5.27 it is refused with the reason."""
+    import warnings
+
+    config = VLAConfig(**SMALL, initializer_range=0.2, seed=3, text_backbone="qwen3_5")
+    rng = np.random.default_rng(0)
+    if Version(transformers.__version__) < Version("5.27"):
+        with pytest.raises(ValueError, match="text_backbone='qwen3_5' needs transformers >= 5.27"):
+            VLAPolicy.create(config, ActionNormalizer.from_data(rng.uniform(-2, 1, (200, D))), texts=INSTRUCTIONS)
+        return
+    policy = VLAPolicy.create(config, ActionNormalizer.from_data(rng.uniform(-2, 1, (200, D))),
+                              ActionNormalizer.from_data(rng.uniform(-1, 1, (200, 2))), texts=INSTRUCTIONS)  # fmt: skip
+    assert type(policy.model.model.language_model).__name__ == "Qwen3_5TextModel"
+    policy.save_pretrained(tmp_path / "policy")
+    loaded = VLAPolicy.from_pretrained(tmp_path / "policy")
+    assert loaded.config.text_backbone == "qwen3_5"
+    outputs = []
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*falling back to its reference", category=UserWarning)
+        for images, text, state in observations(3, config):
+            ar, ar_stats = policy.predict_action_chunk(images, text, state, decoding="autoregressive", constrained=True)
+            for options in ({"horizon": 4}, {}, {"warm_start": ar}):
+                jac, stats = loaded.predict_action_chunk(images, text, state, constrained=True, **options)
+                np.testing.assert_array_equal(ar_stats["token_ids"], stats["token_ids"])
+            assert stats["forward_passes"] == 1  # the warm start: every token at once
+            outputs.append(ar_stats["token_ids"].tolist())
+    assert len({json.dumps(o) for o in outputs}) > 1, "outputs ignore the observation: the test would prove little"
+
+
+def test_unknown_text_backbone_is_refused() -> None:
+    with pytest.raises(ValueError, match="text_backbone must be one of"):
+        VLAConfig(**SMALL, text_backbone="mamba")
+
+
 class _ForceToken:
     """A forward hook on the LM head that makes ``token`` win everywhere: a model that emits a bad chunk."""
 
@@ -335,6 +373,19 @@ def test_save_load_round_trip(random_policy: VLAPolicy, tmp_path: Path) -> None:
             b, sb = loaded.predict_action_chunk(images, text, state, decoding=decoding, constrained=True)
             np.testing.assert_array_equal(a, b)
             np.testing.assert_array_equal(sa["token_ids"], sb["token_ids"])
+
+
+def test_weights_that_do_not_load_are_refused(random_policy: VLAPolicy, tmp_path: Path) -> None:
+    """A checkpoint whose weight names do not match (another release's layout) would leave random weights."""
+    from safetensors.torch import load_file, save_file
+
+    folder = tmp_path / "policy"
+    random_policy.save_pretrained(folder)
+    weights = load_file(folder / "model.safetensors")
+    renamed = {k.replace("language_model.", "lm.", 1): v for k, v in weights.items()}
+    save_file(renamed, folder / "model.safetensors", metadata={"format": "pt"})
+    with pytest.raises(ValueError, match="weights of the policy did not load from model.safetensors"):
+        VLAPolicy.from_pretrained(folder)
 
 
 def test_failed_save_keeps_the_old_policy(random_policy: VLAPolicy, tmp_path: Path, monkeypatch) -> None:

@@ -4,6 +4,9 @@ checkpoint: every decoder runs, the files of the contract are written, and Jacob
 import json
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 from pdvla_generate.cli import main
 
 
@@ -105,3 +108,29 @@ def test_bench_eval_runs_lerobot_eval_batches(so101_checkpoint: Path, tmp_path: 
     assert {r["setting"] for r in records} == {"ar", "jacobi_joint", "jacobi_rows", "jacobi_auto"}
     assert all(r["same_actions_as_ar"] and r["batch_size"] == 2 and r["episodes"] == 2 for r in records)
     assert all(r["calls_per_eval"] >= 2 for r in records)
+
+
+def test_export_arrays_replays_the_same_observations(so101_dataset: Path, tmp_path: Path) -> None:
+    """``pdvla sim export-arrays``: the dataset as one .npz, which train_vla reads and ``pdvla bench --dataset``
+    replays with the same frames as the LeRobotDataset (so both run on a transformers LeRobot does not pin)."""
+    from pdvla_generate.bench.vla import replay_observations
+    from pdvla_generate.sim.cli import main as sim_main
+    from pdvla_generate.sim.episodes import ENV_STATE, STATE
+    from pdvla_generate.vla.train_vla import samples_from_arrays
+
+    out = tmp_path / "frames.npz"
+    sim_main(["export-arrays", "--dataset", str(so101_dataset), "--out", str(out)])
+    assert [p.name for p in tmp_path.iterdir()] == ["frames.npz"]  # written atomically, no temp file left
+    data = np.load(out, allow_pickle=False)
+    assert data["images"].dtype == np.uint8 and data["actions"].shape[1:] == (5, 4)
+    assert len(samples_from_arrays(data["images"], list(data["instructions"]), data["states"], data["actions"])) > 0
+    from_npz = replay_observations(out, 5, [], [], episodes=2, per_episode=3, every=5)
+    from_lerobot = replay_observations(so101_dataset, 5, [STATE, ENV_STATE], ["observation.images.front"], 2, 3, 5)
+    assert len(from_npz) == len(from_lerobot) > 2
+    for a, b in zip(from_npz, from_lerobot, strict=True):
+        assert (a.episode, a.frame, a.instruction) == (b.episode, b.frame, b.instruction)
+        np.testing.assert_array_equal(a.state, b.state)
+        np.testing.assert_array_equal(np.stack(a.images), np.stack(b.images))
+    np.savez(tmp_path / "bad.npz", images=data["images"][:2])
+    with pytest.raises(SystemExit, match="lacks .*episode_index"):
+        replay_observations(tmp_path / "bad.npz", 5, [], [], 1, 1, 5)

@@ -107,7 +107,10 @@ def replay_observations(
     per_episode: int,
     every: int,
 ) -> list[Observation]:
-    """Every ``every``-th frame (a policy's query times) of the first episodes of a LeRobotDataset."""
+    """Every ``every``-th frame (a policy's query times) of the first episodes of a LeRobotDataset, or of the
+    ``.npz`` that ``pdvla sim export-arrays`` wrote from one (no lerobot needed)."""
+    if Path(dataset_root).suffix == ".npz":
+        return _replay_arrays(dataset_root, episodes, per_episode, every)
     try:
         from ..sim.record import lerobot_frames, load_lerobot_dataset
     except ImportError as err:  # pragma: no cover - the sim extra is missing
@@ -125,6 +128,24 @@ def replay_observations(
     chosen = sorted({int(e) for e in dataset.hf_dataset.with_format(None)["episode_index"]})[:episodes]
     frames = lerobot_frames(dataset, chunk_size, state_keys, camera_keys, chosen, every, per_episode)
     return [Observation(ep, frame, s.images, s.instruction, s.state) for ep, frame, s in frames]
+
+
+def _replay_arrays(path: str | Path, episodes: int, per_episode: int, every: int) -> list[Observation]:
+    from ..sim.record import load_arrays
+
+    try:
+        data = load_arrays(path)
+    except (OSError, ValueError) as err:
+        raise SystemExit(f"--dataset: {err}") from err
+    chosen = sorted(set(data["episode_index"].tolist()))[:episodes]
+    out = []
+    for episode in chosen:
+        rows = np.flatnonzero((data["episode_index"] == episode) & (data["frame_index"] % every == 0))[:per_episode]
+        for row in rows:
+            state = data["states"][row] if "states" in data else None
+            text = str(data["instructions"][row])
+            out.append(Observation(int(episode), int(data["frame_index"][row]), list(data["images"][row]), text, state))
+    return out
 
 
 def check_draft(policy: VLAPolicy, draft: VLAPolicy) -> None:

@@ -77,6 +77,7 @@ class PDVLAConfig(PreTrainedConfig):
     text_intermediate_size: int = 256
     text_layers: int = 4
     text_heads: int = 4
+    text_backbone: str = "llama"  # or "qwen3_5": the hybrid (linear + full attention) language model
     vision_hidden_size: int = 64
     vision_layers: int = 2
     seed: int = 0
@@ -170,6 +171,7 @@ class PDVLAConfig(PreTrainedConfig):
             text_layers=self.text_layers,
             text_heads=self.text_heads,
             text_kv_heads=self.text_heads,
+            text_backbone=self.text_backbone,
             vision_hidden_size=self.vision_hidden_size,
             vision_intermediate_size=2 * self.vision_hidden_size,
             vision_layers=self.vision_layers,

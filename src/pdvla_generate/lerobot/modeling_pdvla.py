@@ -281,7 +281,7 @@ class PDVLAPolicy(PreTrainedPolicy):
         vc = vla.config
         fields = ("chunk_size", "n_bins", "zero_bin", "state_bins", "normalizer_mode", "image_size", "patch_size")
         sizes = ("text_hidden_size", "text_intermediate_size", "text_layers", "text_heads", "vision_hidden_size")
-        for name in (*fields, *sizes, "vision_layers", "seed"):
+        for name in (*fields, *sizes, "text_backbone", "vision_layers", "seed"):
             setattr(config, name, getattr(vc, name))
         config.n_action_steps = min(config.n_action_steps, vc.chunk_size)
         config.action_stats = _normalizer_lists(vla.normalizer)

@@ -198,6 +198,14 @@ def export_lerobot(vla: Any, dataset: Any, folder: str | Path, **config: Any) ->
     return Path(folder)
 
 
+def export_command(args: argparse.Namespace) -> None:
+    """a LeRobotDataset as one .npz (train_vla's arrays, episode and frame indices), for another transformers"""
+    from .record import export_arrays, load_lerobot_dataset
+
+    out = export_arrays(load_lerobot_dataset(args.dataset), args.out, args.chunk_size)
+    print(f"{out}: python -m pdvla_generate.vla.train_vla {out} <out>; pdvla bench --dataset {out}")
+
+
 def train_command(args: argparse.Namespace) -> None:
     overrides = json.loads(args.vla_config) if args.vla_config else None
     folder = train_policy(
@@ -413,8 +421,11 @@ def positive_int(text: str) -> int:
 
 
 def dataset_root(text: str) -> Path:
-    """``--dataset``: a recorded LeRobotDataset folder, checked before anything heavy is imported."""
+    """``--dataset``: a recorded LeRobotDataset folder (or, for ``pdvla bench``, its ``export-arrays`` file),
+    checked before anything heavy is imported."""
     root = Path(text)
+    if root.suffix == ".npz" and root.is_file():
+        return root
     if not (root / "meta" / "info.json").exists():
         raise argparse.ArgumentTypeError(
             f"{root} holds no LeRobotDataset (no meta/info.json); record one first: pdvla sim record --out {root}"
@@ -440,6 +451,11 @@ def main(argv: Sequence[str] | None = None) -> None:
                    help="so101: the shipped stateful controller, or the stateless labeller DAgger uses")  # fmt: skip
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(run_fn=record)
+    p = sub.add_parser("export-arrays", help=export_command.__doc__)
+    p.add_argument("--dataset", type=dataset_root, required=True)
+    p.add_argument("--chunk-size", type=positive_int, default=5)
+    p.add_argument("--out", type=Path, required=True, help="an .npz file")
+    p.set_defaults(run_fn=export_command)
     p = sub.add_parser("dagger", help=dagger_command.__doc__)
     p.add_argument("--env", default="so101", choices=sorted(ENVS))
     p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT, help="the policy whose states to label")

@@ -177,6 +177,42 @@ def samples_from_lerobot(
     return VLADataset([sample for _, _, sample in frames])
 
 
+def export_arrays(dataset: Any, out: str | Path, chunk_size: int) -> Path:
+    """Every frame of a LeRobotDataset as the arrays ``python -m pdvla_generate.vla.train_vla`` trains on
+    (images ``[N, K, H, W, 3]`` uint8, instructions, states, action chunks ``[N, m, D]``) plus each frame's
+    ``episode_index`` and ``frame_index``, in one ``.npz`` written atomically. With them the VLA trains and
+    ``pdvla bench`` replays on any transformers release, outside the one LeRobot pins."""
+    import io
+
+    from ..io import atomic_write_bytes
+
+    columns: dict[str, list[Any]] = {k: [] for k in ("images", "instructions", "states", "actions", "episode_index")}
+    frames = []
+    for episode, frame, sample in lerobot_frames(dataset, chunk_size):
+        columns["images"].append(np.stack(sample.images))
+        columns["instructions"].append(sample.instruction)
+        columns["states"].append(sample.state)
+        columns["actions"].append(sample.actions)
+        columns["episode_index"].append(episode)
+        frames.append(frame)
+    if not frames:
+        raise ValueError("the dataset holds no frames to export")
+    arrays = {k: np.asarray(v) for k, v in columns.items() if k != "states" or v[0] is not None}
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays, frame_index=np.asarray(frames))
+    return atomic_write_bytes(out, buffer.getvalue())
+
+
+def load_arrays(path: str | Path) -> dict[str, np.ndarray]:
+    """The arrays of :func:`export_arrays` (no pickled objects), checked for the keys a replay needs."""
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    missing = sorted({"images", "instructions", "actions", "episode_index", "frame_index"} - set(arrays))
+    if missing:
+        raise ValueError(f"{path} lacks {missing}: write it with `pdvla sim export-arrays --dataset ... --out {path}`")
+    return arrays
+
+
 def _image_hwc(value: Any) -> np.ndarray:
     """LeRobot hands images as float CHW in [0, 1]; the VLA processor takes uint8 HWC arrays."""
     arr = _to_numpy(value)

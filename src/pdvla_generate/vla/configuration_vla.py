@@ -18,6 +18,7 @@ __all__ = ["DEFAULT_PROMPT_TEMPLATE", "NORMALIZER_MODES", "VLAConfig"]
 # run of image placeholders per camera, and the begin-of-action token always follows the prompt.
 DEFAULT_PROMPT_TEMPLATE = "In: what action should the robot take to {instruction} ? State: {state} ; {images} Out:"
 NORMALIZER_MODES = ("q99", "mean_std")
+TEXT_BACKBONES = ("llama", "qwen3_5")
 _FORMAT = "pdvla_generate.VLAConfig"
 _VERSION = 1
 
@@ -36,7 +37,9 @@ class VLAConfig:
     LM head) with a smooth code of the bin's value, so neighbouring bins start out alike and a small
     model generalises across bins instead of learning each one from scratch. ``num_images`` cameras
     (the paper: static + gripper) are named by ``camera_names`` for dict inputs. ``vocab_size`` is
-    filled in from the tokenizer when the policy is built.
+    filled in from the tokenizer when the policy is built. ``text_backbone`` picks the language model:
+    Llama (attention only), or Qwen3.5's hybrid (gated delta-net linear attention in every other layer,
+    full attention in the rest; transformers >= 5.27 decodes it exactly in parallel).
     """
 
     chunk_size: int = 5
@@ -60,6 +63,7 @@ class VLAConfig:
     text_layers: int = 4
     text_heads: int = 4
     text_kv_heads: int = 4
+    text_backbone: str = "llama"
     vision_hidden_size: int = 64
     vision_intermediate_size: int = 128
     vision_layers: int = 2
@@ -84,6 +88,8 @@ class VLAConfig:
             raise ValueError(f"VLAConfig.state_dim must be >= 0, got {self.state_dim}")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size {self.image_size} must be a multiple of patch_size {self.patch_size}")
+        if self.text_backbone not in TEXT_BACKBONES:
+            raise ValueError(f"text_backbone must be one of {TEXT_BACKBONES}, got {self.text_backbone!r}")
         if self.normalizer_mode not in NORMALIZER_MODES:
             raise ValueError(f"normalizer_mode must be one of {NORMALIZER_MODES}, got {self.normalizer_mode!r}")
         if not self.action_low < self.action_high:

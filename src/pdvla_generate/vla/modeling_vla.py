@@ -24,6 +24,7 @@ import numpy as np
 import torch
 import transformers
 from numpy.typing import ArrayLike, NDArray
+from packaging.version import Version
 from transformers import GenerationConfig, LlavaForConditionalGeneration, PreTrainedTokenizerFast
 from transformers.generation.logits_process import LogitsProcessor, LogitsProcessorList
 
@@ -95,8 +96,44 @@ def _ordinal_init(model: LlavaForConditionalGeneration, config: VLAConfig, ids: 
         head[first_action:] = ordinal_code(config.n_bins, head.shape[1], std)
 
 
+def _text_config(config: VLAConfig, token_kwargs: dict[str, int]) -> transformers.PretrainedConfig:
+    """The language model's config: Llama, or Qwen3.5's hybrid with the same widths (its linear-attention
+    layers get as many heads as its attention layers, and a 4-tap causal convolution; transformers >= 5.27)."""
+    sizes = dict(
+        vocab_size=config.vocab_size,
+        hidden_size=config.text_hidden_size,
+        intermediate_size=config.text_intermediate_size,
+        num_hidden_layers=config.text_layers,
+        num_attention_heads=config.text_heads,
+        num_key_value_heads=config.text_kv_heads,
+        max_position_embeddings=config.max_position_embeddings,
+        initializer_range=config.initializer_range,
+        tie_word_embeddings=False,
+        **token_kwargs,
+    )
+    if config.text_backbone == "llama":
+        return transformers.LlamaConfig(**sizes)
+    if Version(transformers.__version__) < Version("5.27"):
+        raise ValueError(
+            f"text_backbone='qwen3_5' needs transformers >= 5.27 (this is {transformers.__version__}): older releases "
+            "cannot roll its recurrent state back (Jacobi would go one token per pass), and 5.5 saves a LLaVA with a "
+            "Qwen3.5 language model under weight names it does not load back. Upgrade, or use text_backbone='llama'."
+        )
+    head_dim = config.text_hidden_size // config.text_heads
+    return transformers.Qwen3_5TextConfig(
+        **sizes,
+        head_dim=head_dim,
+        linear_num_value_heads=config.text_heads,
+        linear_num_key_heads=config.text_kv_heads,
+        linear_key_head_dim=head_dim,
+        linear_value_head_dim=head_dim,
+        linear_conv_kernel_dim=4,
+        full_attention_interval=2,
+    )
+
+
 def build_small_vla(config: VLAConfig, ids: VLATokenIds | None = None) -> LlavaForConditionalGeneration:
-    """A randomly initialised LLaVA (CLIP vision tower + Llama) sized by ``config``, in eval mode.
+    """A randomly initialised LLaVA (CLIP vision tower + Llama or Qwen3.5) sized by ``config``, in eval mode.
 
     Initialisation is seeded by ``config.seed`` without touching the global RNG. ``ids`` are the
     tokenizer's special ids (default: the fixed layout of ``build_vla_tokenizer``).
@@ -114,18 +151,7 @@ def build_small_vla(config: VLAConfig, ids: VLATokenIds | None = None) -> LlavaF
         projection_dim=config.vision_hidden_size,
     )
     token_kwargs = {"pad_token_id": ids.pad, "bos_token_id": ids.bos, "eos_token_id": ids.end_action}
-    text = transformers.LlamaConfig(
-        vocab_size=config.vocab_size,
-        hidden_size=config.text_hidden_size,
-        intermediate_size=config.text_intermediate_size,
-        num_hidden_layers=config.text_layers,
-        num_attention_heads=config.text_heads,
-        num_key_value_heads=config.text_kv_heads,
-        max_position_embeddings=config.max_position_embeddings,
-        initializer_range=config.initializer_range,
-        tie_word_embeddings=False,
-        **token_kwargs,
-    )
+    text = _text_config(config, token_kwargs)
     llava = transformers.LlavaConfig(
         vision_config=vision,
         text_config=text,
@@ -651,7 +677,17 @@ class VLAPolicy:
         """Load a policy written by ``save_pretrained`` (local folder only, nothing from the Hub)."""
         tokenizer, config, normalizer, state_normalizer = cls.load_assets(folder)
         kwargs = {} if dtype is None else {"dtype": dtype}
-        model = LlavaForConditionalGeneration.from_pretrained(str(folder), local_files_only=True, **kwargs)
+        model, info = LlavaForConditionalGeneration.from_pretrained(
+            str(folder), local_files_only=True, output_loading_info=True, **kwargs
+        )
+        missing = sorted(info.get("missing_keys") or ())
+        if missing:  # a model with freshly initialised weights would decode confidently wrong actions
+            raise ValueError(
+                f"{folder}: {len(missing)} weights of the policy did not load from model.safetensors (e.g. "
+                f"{missing[0]!r}), so they would be random. The file does not match this transformers release "
+                f"({transformers.__version__}) or was not written by VLAPolicy.save_pretrained; save it again with "
+                "the release that trained it."
+            )
         policy = cls(model, tokenizer, config, normalizer, state_normalizer)
         policy = policy.to(device) if device is not None else policy
         return policy.load_guess_head(folder) if GuessHead.exists(folder) else policy
