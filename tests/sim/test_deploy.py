@@ -356,7 +356,8 @@ def test_client_reconnects_after_the_server_restarts_mid_episode(tmp_path):
     log = tmp_path / "server.log"
     server = Server(log, "AR")
     client_log = open(tmp_path / "client.log", "w")
-    client = subprocess.Popen(_client(server, record_dir, episode_ticks=150, realtime="true"),
+    # three 15 s episodes: a restarted server once took 14 s to come up on a loaded CI host, past the end of one
+    client = subprocess.Popen(_client(server, record_dir, episodes=3, episode_ticks=150, realtime="true"),
                               stdout=client_log, stderr=subprocess.STDOUT, env=ENV, cwd=tmp_path)  # fmt: skip
     try:
         _wait_for(lambda: log.read_text().count("Action chunk #") >= 2, 120, "action chunk", client)
@@ -367,8 +368,8 @@ def test_client_reconnects_after_the_server_restarts_mid_episode(tmp_path):
     finally:
         client.kill()
         server.stop(signal.SIGKILL)
-    (episode,) = _episodes(record_dir)  # it cannot succeed while it holds still, so it outlasts the outage
-    assert episode["stalls"] >= 5  # the robot held still while the server was away
+    episodes = _episodes(record_dir)
+    assert len(episodes) == 3 and sum(e["stalls"] for e in episodes) >= 5  # it held still while the server was away
     record = json.loads((record_dir / "client.json").read_text())
     assert len(record["outages"]) == 1 and record["outages"][0] >= 1.0 and not record["gave_up"]
     assert "reconnected to the policy server" in (tmp_path / "client.log").read_text()
