@@ -7,7 +7,8 @@ silent mismatch.
   older releases, whose state-space caches cannot take a guess back.
 - The hybrids Bamba, GraniteMoeHybrid, Zamba2 and KimiLinear (Mamba2 or delta-rule layers beside attention):
   the same. Zamba's Mamba layers record no per-token states: one token per pass with a warning.
-- Multi-head latent attention (DeepSeek V3): exact on every release.
+- Multi-head latent attention (DeepSeek V2, V3; keys and values of different widths): exact on every release,
+  jointly and row by row with the holes squeezed out of the cache.
 - Encoder-decoder models (T5, BART): exact over the decoder.
 - RWKV (an RNN state outside any cache): refused, saying what is missing (not "use use_cache=True").
 - RecurrentGemma (state inside its modules) and Whisper (generate post-processes into segments): refused.
@@ -71,9 +72,14 @@ SPECS = {
     "zamba": ("ZambaConfig", "ZambaForCausalLM",
               dict(TEXT, **HEADS, num_hidden_layers=6, attn_layer_period=2, attn_layer_offset=1, n_mamba_heads=2,
                    mamba_d_state=8, use_mamba_kernels=False)),
+    # latent attention: keys 16 wide (nope + rope), values 24, so a cache copy that takes one width for both fails
+    "deepseek_v2": ("DeepseekV2Config", "DeepseekV2ForCausalLM",
+                    dict(TEXT, **HEADS, kv_lora_rank=16, q_lora_rank=16, qk_rope_head_dim=8, qk_nope_head_dim=8,
+                         v_head_dim=24, n_routed_experts=4, n_shared_experts=1, num_experts_per_tok=2,
+                         moe_intermediate_size=16, first_k_dense_replace=1, topk_method="greedy")),
     "deepseek_v3": ("DeepseekV3Config", "DeepseekV3ForCausalLM",
                     dict(TEXT, **HEADS, kv_lora_rank=16, q_lora_rank=16, qk_rope_head_dim=8, qk_nope_head_dim=8,
-                         v_head_dim=16, n_routed_experts=4, num_experts_per_tok=2, moe_intermediate_size=16,
+                         v_head_dim=24, n_routed_experts=4, num_experts_per_tok=2, moe_intermediate_size=16,
                          first_k_dense_replace=1, n_group=1, topk_group=1)),
     "t5": ("T5Config", "T5ForConditionalGeneration",
            dict(vocab_size=96, d_model=32, d_kv=8, d_ff=64, num_layers=2, num_heads=2, decoder_start_token_id=0)),
@@ -89,7 +95,7 @@ SPECS = {
 STATE_SPACE = ("mamba", "mamba2", "falcon_mamba", "jamba", "bamba", "granitemoehybrid", "zamba2", "kimi_linear",
                "qwen3_next", "qwen3_5")  # fmt: skip
 ENCODER_DECODER = ("t5", "bart")
-LATENT_ATTENTION = ("deepseek_v3",)  # multi-head latent attention: compressed keys and values in the cache
+LATENT_ATTENTION = ("deepseek_v2", "deepseek_v3")  # latent attention: keys and values of other widths in the cache
 
 
 def build(name: str, sharpness: float = 4.0) -> torch.nn.Module:
@@ -483,3 +489,36 @@ def test_git_decodes_a_batch_jointly_and_row_by_row_would_differ(monkeypatch):
     monkeypatch.setattr(rows, "ROWS_REFUSED", {})
     ar, jac = _padded_rows_run(model)
     assert jac.jacobi.per_row and not torch.equal(ar.sequences, jac.sequences)
+
+
+@pytest.mark.parametrize("name", LATENT_ATTENTION)
+def test_latent_attention_padded_batch_row_by_row_with_compaction(monkeypatch, name):
+    """Keys and values of different widths: compaction gathers each with its own width (it once took the keys'
+    for both: a crash, or values silently cut). A compaction that does so again fails: the negative control."""
+    from pdvla_generate import rows
+
+    model = build(name)
+    widths = []
+    compact = rows.RowForward.compact
+
+    def counted(self):
+        widths.extend((layer.keys.shape[-1], layer.values.shape[-1]) for layer in self.cache.layers)
+        compact(self)
+
+    monkeypatch.setattr(rows, "COMPACT_WASTE", 0.0)  # squeeze the holes out after every pass
+    monkeypatch.setattr(rows.RowForward, "compact", counted)
+    ar, jac = _padded_rows_run(model)
+    assert torch.equal(ar.sequences, jac.sequences) and jac.jacobi.per_row
+    assert widths and all(keys != values for keys, values in widths), "the test needs keys and values apart"
+
+    key_width = model.config.qk_nope_head_dim + model.config.qk_rope_head_dim
+
+    def with_the_keys_width(states, index):
+        return states.gather(2, index[:, None, :, None].expand(-1, states.shape[1], -1, key_width))
+
+    monkeypatch.setattr(rows, "_gather_slots", with_the_keys_width)
+    try:
+        ar, jac = _padded_rows_run(model)
+    except Exception:  # noqa: BLE001 (a crash is how the bug showed)
+        return
+    assert not torch.equal(ar.sequences, jac.sequences)

@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from test_multitoken import _batch_with_staggered_eos
 
 import pdvla_generate as pg
+from pdvla_generate import rows
 from pdvla_generate import width as width_module
 from pdvla_generate.rows import RowForward
 from pdvla_generate.tiny import EOS_TOKEN_ID
@@ -115,15 +116,16 @@ def test_squeezing_the_holes_out_keeps_the_output(arch, monkeypatch):
     compact = RowForward.compact
     sizes = []
 
-    def always(self, waste=0.25):
-        compact(self, waste=0.0)
+    def always(self):
+        compact(self)
         sizes.append((self.slots, int(self.mask.sum(-1).max())))
 
+    monkeypatch.setattr(rows, "COMPACT_WASTE", 0.0)
     monkeypatch.setattr(RowForward, "compact", always)
     assert same(ar, m.generate(**kwargs, **run))
     assert sizes and all(slots == longest for slots, longest in sizes)
 
-    def shuffled(self, waste=0.25):
+    def shuffled(self):
         always(self)
         for layer in self.cache.layers:  # the kept slots in the wrong order: positions and keys no longer agree
             layer.keys, layer.values = layer.keys.flip(2), layer.values.flip(2)

@@ -183,7 +183,7 @@ PREFIX_LM_4X = ("paligemma",)
 
 def causal_window_mask(mask2d: torch.Tensor | None, past: int, k: int, model: Any) -> torch.Tensor:
     """An inverted 4D mask [batch, 1, k, past + k]: window query i sees keys <= past + i that are not padding."""
-    device = model.device
+    device = mask2d.device if mask2d is not None else model.device  # model.device is meta when offloaded
     dtype = getattr(getattr(model, "model", model), "text_config_dtype", None) or model.dtype  # the class's own
     keys = torch.arange(past + k, device=device)
     visible = (keys[None, :] <= (past + torch.arange(k, device=device))[:, None])[None, None]

@@ -232,7 +232,7 @@ def jacobi_generate(
             stats.joint_reason = joint_reason(model, model_kwargs, key, out, past, options, stats, auto)
             stats.per_row = stats.joint_reason is None
             blocks = (
-                RowForward(model, key, model_kwargs, past)
+                RowForward(model, key, model_kwargs, past, input_ids.device)
                 if stats.per_row
                 else _ForwardBlocks(model, key, model_kwargs)
             )
@@ -282,24 +282,25 @@ def joint_reason(
         return "one token per pass"
     if not out.vectorised:
         return "scores, logits or stopping criteria other than length and EOS are returned or checked token by token"
-    reason = per_row_reason(model, model_kwargs, key, out.ids.shape[0], past)
+    reason = per_row_reason(model, model_kwargs, key, out.ids.shape[0], past, out.ids.device)
     return None if reason == "one row" and auto else reason
 
 
-def _width_key(model: Any, rows: int) -> tuple:
-    return rows, str(model.device), str(next(model.parameters()).dtype)
+def _width_key(model: Any, rows: int, device: torch.device) -> tuple:
+    """The pass-cost table's key; the inputs' device (``model.device`` is ``meta`` when offloaded)."""
+    return rows, str(device), str(next(model.parameters()).dtype)
 
 
 def auto_width(model: Any, blocks: RowForward, horizon: int) -> WidthPolicy:
     """``horizon="auto"``'s policy, its pass cost measured on this cache the first time this batch size is seen."""
     rows = len(blocks.rows)
     measure = lambda widths: PassCost.measure(blocks.run_and_forget, rows, widths)  # noqa: E731
-    return width_policy(model, _width_key(model, rows), horizon, measure)
+    return width_policy(model, _width_key(model, rows, blocks.mask.device), horizon, measure)
 
 
 def _one_token_policy(model: Any, input_ids: torch.LongTensor, horizon: int) -> WidthPolicy | None:
     """``horizon="auto"``'s policy when it already knows that one token per pass is best for this batch size."""
-    policy = known_policy(model, _width_key(model, input_ids.shape[0]), horizon)
+    policy = known_policy(model, _width_key(model, input_ids.shape[0], input_ids.device), horizon)
     return policy if policy is not None and policy.best(input_ids.shape[0], max(1, horizon - 1)) == 1 else None
 
 

@@ -69,6 +69,11 @@ ROWS_REFUSED = {
 }
 
 
+# holes may take this share of the cache before :meth:`RowForward.compact` squeezes them out (attention reads
+# them all; a copy of the cache costs about one pass)
+COMPACT_WASTE = 0.25
+
+
 # families whose own masks ignored the holes on older releases (found by the --rows sweep there)
 ROWS_REFUSED_BEFORE = {
     "paligemma": ("5.27", "its prefix-LM mask over a multi-token window ignores the holes before transformers 5.27"),
@@ -76,8 +81,10 @@ ROWS_REFUSED_BEFORE = {
 }
 
 
-def per_row_reason(model: Any, model_kwargs: dict, key: str, batch: int, past: int) -> str | None:
-    """Why this call cannot decode row by row (None when it can)."""
+def per_row_reason(
+    model: Any, model_kwargs: dict, key: str, batch: int, past: int, device: torch.device | str = "cpu"
+) -> str | None:
+    """Why this call cannot decode row by row (None when it can); ``device``: where the inputs are."""
     cache = model_kwargs.get(key)
     layers = list(getattr(cache, "layers", []) or [])
     if batch < 2:
@@ -105,7 +112,7 @@ def per_row_reason(model: Any, model_kwargs: dict, key: str, batch: int, past: i
             return f"per-token {name}"
     if (pos := model_kwargs.get("position_ids")) is not None and pos.dim() != 2:
         return "position ids that are not one per token"
-    sequence = torch.zeros(batch, past + 1, dtype=torch.long, device=model.device)
+    sequence = torch.zeros(batch, past + 1, dtype=torch.long, device=device)
     probe = window_inputs(model, sequence, 1, past, model_kwargs)  # builds inputs, runs nothing
     extra = sorted(k for k, v in probe.items() if v is not None and k not in _WINDOW_INPUTS)
     if extra:
@@ -118,15 +125,15 @@ class RowForward:
 
     ``rows`` lists which rows of the call's batch the cache holds, in order; ``mask`` says which
     cache slots each of them may attend to and ``next_position`` is the position id of its next token.
+    ``device`` is the inputs' device, not ``model.device``: that is ``meta`` under accelerate's offloading.
     """
 
-    def __init__(self, model: Any, key: str, model_kwargs: dict, past: int) -> None:
+    def __init__(self, model: Any, key: str, model_kwargs: dict, past: int, device: torch.device | str) -> None:
         self.model = model
         self.key = key
         kwargs = dict(model_kwargs)
         mask = kwargs.pop("attention_mask", None)
         batch = _batch_of(kwargs[key], mask)
-        device = model.device
         self.mask = (torch.ones(batch, past, device=device) if mask is None else mask[:, :past].to(device)).long()
         positions = kwargs.pop("position_ids", None)
         if positions is not None:
@@ -163,21 +170,20 @@ class RowForward:
         self.next_position = self.next_position + accepted
         self.compact()
 
-    def compact(self, waste: float = 0.25) -> None:
-        """Squeeze the holes out once they are more than ``waste`` of the cache (attention reads them all).
+    def compact(self) -> None:
+        """Squeeze the holes out once they are more than ``COMPACT_WASTE`` of the cache.
 
         Each row's kept slots move, in order, to the right end; the rows that hold fewer are left-padded,
         as generate pads prompts. Keys keep their rotary positions, so nothing else changes.
         """
         longest = int(self.mask.sum(-1).max())
-        if self.slots - longest <= waste * self.slots:
+        if self.slots - longest <= COMPACT_WASTE * self.slots:
             return
         order = torch.sort(self.mask, dim=1, stable=True)  # holes first, kept slots after, in their order
         index = order.indices[:, self.slots - longest :]
         for layer in self.cache.layers:
-            gather = index[:, None, :, None].expand(-1, layer.keys.shape[1], -1, layer.keys.shape[-1])
-            layer.keys = layer.keys.gather(2, gather)
-            layer.values = layer.values.gather(2, gather)
+            layer.keys = _gather_slots(layer.keys, index)
+            layer.values = _gather_slots(layer.values, index)  # its own width: latent attention's differs
         self.mask = order.values[:, self.slots - longest :].contiguous()
         self.slots = longest
 
@@ -198,6 +204,11 @@ class RowForward:
         self.keep(torch.zeros(len(self.rows), dtype=torch.long, device=self.mask.device), width)
         if self.mask.device.type == "cuda":
             torch.cuda.synchronize(self.mask.device)
+
+
+def _gather_slots(states: torch.Tensor, index: torch.LongTensor) -> torch.Tensor:
+    """``states[b, :, index[b, j], :]`` for a cache tensor ``[batch, heads, slots, width]``."""
+    return states.gather(2, index[:, None, :, None].expand(-1, states.shape[1], -1, states.shape[-1]))
 
 
 def _batch_of(cache: Any, mask: torch.Tensor | None) -> int:
