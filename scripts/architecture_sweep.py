@@ -147,7 +147,7 @@ def shrink(config: Any) -> None:
             shrink(value)
 
 
-def build(model_type: str, class_name: str) -> Any:
+def build(model_type: str, class_name: str, dtype: torch.dtype = torch.float32) -> Any:
     cls = getattr(transformers, class_name)
     config = transformers.AutoConfig.for_model(model_type)
     own = getattr(cls, "config_class", None)
@@ -163,7 +163,7 @@ def build(model_type: str, class_name: str) -> Any:
         for parameter in model.parameters():
             if parameter.dim() > 1:
                 parameter.mul_(4.0)
-    return pg.enable(model)
+    return pg.enable(model.to(dtype))
 
 
 def vocab_size(model: Any) -> int:
@@ -194,35 +194,65 @@ def jacobi_run(model: Any, kwargs: dict[str, Any], **options: Any) -> tuple[Any,
         return None, {"result": "crash", "detail": f"{type(err).__name__}: {str(err)[:160]}"}
 
 
+DRAWS = (0, 1)  # input draws per class: one draw let a wrong position pass where its tokens happened to agree
+
+
 def check(model: Any, jacobi_options: dict[str, Any] | None = None) -> dict[str, Any]:
-    ids = torch.randint(10, min(vocab_size(model), 1000), (1, 6), generator=torch.Generator().manual_seed(0))
-    kwargs = dict(input_ids=ids, attention_mask=torch.ones_like(ids), max_new_tokens=NEW_TOKENS, do_sample=False,
-                  min_new_tokens=NEW_TOKENS, return_dict_in_generate=True, output_logits=True)  # fmt: skip
-    if getattr(model.config, "is_encoder_decoder", False) and model.generation_config.decoder_start_token_id is None:
-        kwargs["decoder_start_token_id"] = 0
-    try:
-        ar = model.generate(**kwargs)
-    except Exception as err:  # noqa: BLE001 - the model's own greedy loop; not ours
-        return {"result": "greedy fails", "detail": f"{type(err).__name__}: {str(err)[:160]}"}
+    """Greedy against Jacobi on each draw: random guesses at horizons 1, 4 and the whole output, then a warm start
+    (greedy's answer, every third token wrong) whose passes commit several tokens; tokens and raw logits."""
     outcome: dict[str, Any] = {"result": "exact", "passes": {}}
-    for horizon in (1, 4, NEW_TOKENS):
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            jac, ended = jacobi_run(model, kwargs, horizon=horizon, seed=0, **(jacobi_options or {}))
-            if ended is not None:
-                return ended
-        gap = max(float((a - b).abs().max()) for a, b in zip(ar.logits, jac.logits, strict=True))
-        scale = max(float(a.abs().max()) for a in ar.logits) or 1.0
-        if not torch.equal(ar.sequences, jac.sequences) or gap > 1e-3 * scale + 1e-4:
-            return {"result": "MISMATCH", "detail": f"horizon {horizon}: logits {gap:.2e} off on a {scale:.2e} scale"}
-        outcome["passes"][horizon] = jac.jacobi.forward_passes
-        if any(w.category is RuntimeWarning and "one token per pass" in str(w.message) for w in caught):
-            outcome["result"] = "fallback"
+    for draw in DRAWS:
+        ids = torch.randint(10, min(vocab_size(model), 1000), (1, 6), generator=torch.Generator().manual_seed(draw))
+        kwargs = dict(input_ids=ids, attention_mask=torch.ones_like(ids), max_new_tokens=NEW_TOKENS, do_sample=False,
+                      min_new_tokens=NEW_TOKENS, return_dict_in_generate=True, output_logits=True)  # fmt: skip
+        start = model.generation_config.decoder_start_token_id
+        if getattr(model.config, "is_encoder_decoder", False) and start is None:
+            kwargs["decoder_start_token_id"] = 0
+        try:
+            ar = model.generate(**kwargs)
+        except Exception as err:  # noqa: BLE001 - the model's own greedy loop; not ours
+            return {"result": "greedy fails", "detail": f"{type(err).__name__}: {str(err)[:160]}"}
+        near = ar.sequences[:, -NEW_TOKENS:].clone()
+        near[:, 2::3] = (near[:, 2::3] + 1) % min(vocab_size(model), 1000)
+        runs = [(f"horizon {h}", {"horizon": h, "seed": 0}) for h in (1, 4, NEW_TOKENS)]
+        runs.append(("warm start", {"horizon": NEW_TOKENS, "init": near}))
+        for label, run in runs:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                jac, ended = jacobi_run(model, kwargs, **run, **(jacobi_options or {}))
+                if ended is not None:
+                    return ended
+            gap = max(float((a - b).abs().max()) for a, b in zip(ar.logits, jac.logits, strict=True))
+            scale = max(float(a.abs().max()) for a in ar.logits) or 1.0
+            if not torch.equal(ar.sequences, jac.sequences) or gap > 1e-3 * scale + 1e-4:
+                detail = f"draw {draw}, {label}: logits {gap:.2e} off on a {scale:.2e} scale"
+                return {"result": "MISMATCH", "detail": detail}
+            if draw == DRAWS[0] and "seed" in run:
+                outcome["passes"][run["horizon"]] = jac.jacobi.forward_passes
+            if any(w.category is RuntimeWarning and "one token per pass" in str(w.message) for w in caught):
+                outcome["result"] = "fallback"
     return outcome
 
 
 def check_rows(model: Any) -> dict[str, Any]:
-    """Per-row progress on a left-padded batch of three, with guesses that make rows accept differently."""
+    """Per-row progress on a left-padded batch of three, with guesses that make rows accept differently, and
+    the holes squeezed out of the cache after every pass (compaction, which otherwise waits for a quarter)."""
+    with _compaction_forced():
+        return _check_rows(model)
+
+
+@contextlib.contextmanager
+def _compaction_forced() -> Any:
+    from pdvla_generate import rows
+
+    waste, rows.COMPACT_WASTE = rows.COMPACT_WASTE, 0.0
+    try:
+        yield
+    finally:
+        rows.COMPACT_WASTE = waste
+
+
+def _check_rows(model: Any) -> dict[str, Any]:
     generator = torch.Generator().manual_seed(0)
     ids = torch.randint(10, min(vocab_size(model), 1000), (3, 7), generator=generator)
     mask = torch.ones_like(ids)
@@ -273,6 +303,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     p.add_argument("--static", action="store_true", help="the fixed-shape static-cache path of compile=True")
     p.add_argument("--rows", action="store_true", help="per-row progress in a left-padded batch (tokens)")
     p.add_argument("--tag", default="", help="appended to the file names, e.g. the transformers release")
+    p.add_argument("--float64", action="store_true", help="float64 (the MoE classes that refuse it: float32)")
     args = p.parse_args(argv)
     options = {"compile": {"disable": True}} if args.static else {}
     pin_threads()
@@ -285,7 +316,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         record: dict[str, Any] = {"model_type": model_type, "class": name}
         signal.alarm(args.timeout)
         try:
-            model = build(model_type, name)
+            model = build(model_type, name, torch.float64 if args.float64 else torch.float32)
         except Timeout:
             record.update(result="build failed", detail="timeout")
         except Exception as err:  # noqa: BLE001 - the generic shrinking recipe does not fit every class
@@ -293,12 +324,16 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         else:
             try:
                 record.update(check_rows(model) if args.rows else check(model, options))
+                refused = any(word in str(record.get("detail", "")) for word in ("Double", "float64"))
+                if args.float64 and record["result"] in ("greedy fails", "crash") and refused:
+                    record.update(check(model.float(), options), detail="float32: this class refuses float64")
             except Timeout:
                 record.update(result="timeout", detail=f"over {args.timeout} s")
         finally:
             signal.alarm(0)
         records.append(record)
     name = "architectures" + ("_static" if args.static else "_rows" if args.rows else "") + ("_subset" if only else "")
+    name += "_float64" if args.float64 else ""
     name += f"_{args.tag}" if args.tag else ""
     atomic_write_json(args.out / f"{name}.json", {"machine": machine_info(), "runs": records})
     atomic_write_text(args.out / f"{name}.md", markdown(records))

@@ -142,6 +142,7 @@ def test_every_init_gives_the_greedy_output(init):
 def _first_window_guesses(m, kwargs: dict, **options) -> tuple[torch.Tensor, torch.Tensor]:
     """The guesses Jacobi feeds in its first pass (the window after the prefill, last committed token dropped)
     and the output; read off the model's own forward inputs with a pre-hook."""
+    pg.support.is_causal(m)  # its probe is a forward of its own, once per model: not one of the passes read here
     fed: list[torch.Tensor] = []
     hook = m.register_forward_pre_hook(lambda module, args, kw: fed.append(kw["input_ids"].clone()), with_kwargs=True)
     try:

@@ -117,8 +117,8 @@ def prompts(model, count: int = 3) -> list[torch.LongTensor]:
     return [torch.randint(3, model.config.vocab_size, (1, 6), generator=generator) for _ in range(count)]
 
 
-def decode(model, ids: torch.LongTensor, **jacobi) -> transformers.utils.ModelOutput:
-    kwargs = dict(input_ids=ids, max_new_tokens=NEW_TOKENS, do_sample=False, min_new_tokens=NEW_TOKENS,
+def decode(model, input_ids: torch.LongTensor, **jacobi) -> transformers.utils.ModelOutput:
+    kwargs = dict(input_ids=input_ids, max_new_tokens=NEW_TOKENS, do_sample=False, min_new_tokens=NEW_TOKENS,
                   return_dict_in_generate=True, output_logits=True)  # fmt: skip
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # kernels falling back to their reference code
@@ -511,7 +511,7 @@ def test_latent_attention_padded_batch_row_by_row_with_compaction(monkeypatch, n
     assert torch.equal(ar.sequences, jac.sequences) and jac.jacobi.per_row
     assert widths and all(keys != values for keys, values in widths), "the test needs keys and values apart"
 
-    key_width = model.config.qk_nope_head_dim + model.config.qk_rope_head_dim
+    key_width = widths[0][0]
 
     def with_the_keys_width(states, index):
         return states.gather(2, index[:, None, :, None].expand(-1, states.shape[1], -1, key_width))
@@ -522,3 +522,211 @@ def test_latent_attention_padded_batch_row_by_row_with_compaction(monkeypatch, n
     except Exception:  # noqa: BLE001 (a crash is how the bug showed)
         return
     assert not torch.equal(ar.sequences, jac.sequences)
+
+
+# ------------------------------------------------------------------------------------------------
+# classes with a generate or a cache of their own, and outputs Jacobi does not compute
+# ------------------------------------------------------------------------------------------------
+
+
+def dia() -> torch.nn.Module:
+    if not hasattr(transformers, "DiaForConditionalGeneration"):
+        pytest.skip(f"transformers {transformers.__version__} has no Dia")
+    layer = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
+                 num_key_value_heads=2, head_dim=16)  # fmt: skip
+    config = transformers.DiaConfig(
+        encoder_config=dict(layer, vocab_size=64),
+        decoder_config=dict(layer, cross_num_attention_heads=2, cross_head_dim=16, cross_num_key_value_heads=2,
+                            cross_hidden_size=32, vocab_size=40, num_channels=2),  # fmt: skip
+        delay_pattern=[0, 1], pad_token_id=39, eos_token_id=38, bos_token_id=37,
+    )  # fmt: skip
+    torch.manual_seed(0)
+    return transformers.DiaForConditionalGeneration(config).eval()
+
+
+def test_a_generate_that_drops_the_hook_is_refused_not_passed_off_as_jacobi():
+    """Dia's own generate drops custom_generate: its stock output must not come back as Jacobi's."""
+    model = dia()
+    ids = torch.randint(3, 60, (1, 5), generator=torch.Generator().manual_seed(0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        stock = model.generate(input_ids=ids, max_new_tokens=4, do_sample=False, custom_generate=pg.jacobi_generate)
+        assert pg.last_stats(model) is None and stock is not None, "the control: the hook is dropped silently"
+        pg.enable(model)
+        with pytest.raises(pg.UnsupportedModelError, match="ignored transformers' custom_generate"):
+            model.generate(input_ids=ids, max_new_tokens=4, do_sample=False, decoding="jacobi")
+
+
+class OwnGenerateLlama(transformers.LlamaForCausalLM):
+    """A class with a generate of its own that checks its keywords and knows no custom_generate (Musicgen's)."""
+
+    def generate(self, input_ids=None, **kwargs):
+        self._validate_model_kwargs(dict(kwargs))
+        return super().generate(input_ids=input_ids, **kwargs)
+
+
+def test_a_generate_without_the_hook_says_jacobi_cannot_run_not_what_to_pass():
+    config = transformers.LlamaConfig(**TEXT, **HEADS)
+    model = pg.enable(OwnGenerateLlama(config).eval())
+    ids = torch.randint(3, 90, (1, 5))
+    with pytest.raises(pg.UnsupportedModelError, match="does not take transformers' custom_generate") as caught:
+        model.generate(input_ids=ids, max_new_tokens=4, do_sample=False, decoding="jacobi")
+    assert "call pdvla_generate.enable" not in str(caught.value)
+    with pytest.raises(ValueError, match="call pdvla_generate.enable"):  # never enabled: the usual advice
+        transformers.LlamaForCausalLM(config).generate(input_ids=ids, max_new_tokens=4, decoding="jacobi")
+
+
+@pytest.mark.skipif(not hasattr(transformers, "MiniMaxForCausalLM"), reason="no MiniMax on this release")
+def test_minimax_refusal_names_the_cache_it_builds_itself():
+    config = transformers.MiniMaxConfig(**TEXT, **HEADS, num_local_experts=2, num_experts_per_tok=1, head_dim=16,
+                                        layer_types=["linear_attention", "full_attention"])  # fmt: skip
+    model = pg.enable(transformers.MiniMaxForCausalLM(config).eval())
+    with pytest.raises(ValueError, match=r"builds its own \(MiniMaxCache\) inside its forward"):
+        model.generate(input_ids=torch.randint(3, 90, (1, 5)), max_new_tokens=4, do_sample=False, decoding="jacobi")
+
+
+@pytest.mark.parametrize("flag", ["output_attentions", "output_hidden_states"])
+def test_attentions_and_hidden_states_are_refused_with_the_way_out(flag):
+    model = build("deepseek_v3")
+    ids = prompts(model, 1)[0]
+    asked = dict(max_new_tokens=4, do_sample=False, return_dict_in_generate=True, **{flag: True})
+    assert getattr(model.generate(input_ids=ids, **asked), flag.removeprefix("output_")) is not None
+    with pytest.raises(ValueError, match=f"not {flag}.*decoding='autoregressive'"):
+        model.generate(input_ids=ids, **asked, decoding="jacobi")
+    tokens = model.generate(input_ids=ids, max_new_tokens=4, do_sample=False, **{flag: True}, decoding="jacobi")
+    assert torch.equal(tokens, model.generate(input_ids=ids, max_new_tokens=4, do_sample=False))  # no dict: ignored
+
+
+@pytest.mark.parametrize("name", ENCODER_DECODER)
+def test_encoder_decoders_return_greedys_output_type(name):
+    model = build(name)
+    ids = prompts(model, 1)[0]
+    ar = decode(model, ids)
+    jac = decode(model, ids, decoding="jacobi", horizon=4)
+    assert isinstance(jac, type(ar)) and isinstance(jac, pg.JacobiEncoderDecoderOutput)
+    assert_same(ar, jac)
+
+
+def csm() -> torch.nn.Module:
+    if not hasattr(transformers, "CsmForConditionalGeneration"):
+        pytest.skip(f"transformers {transformers.__version__} has no CSM")
+    layer = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
+                 num_key_value_heads=2, head_dim=16)  # fmt: skip
+    config = transformers.CsmConfig(
+        **layer, num_codebooks=4, vocab_size=16, text_vocab_size=64, codebook_pad_token_id=15,
+        codebook_eos_token_id=0, pad_token_id=63, bos_token_id=62, eos_token_id=61, audio_token_id=60,
+        audio_eos_token_id=59,
+        depth_decoder_config=dict(layer, num_codebooks=4, backbone_hidden_size=32, vocab_size=16),
+    )  # fmt: skip
+    torch.manual_seed(0)
+    return transformers.CsmForConditionalGeneration(config).eval()
+
+
+def test_a_model_with_a_depth_decoder_is_refused_at_every_horizon(monkeypatch):
+    """CSM emits a frame of audio codebooks per step through its depth decoder: refused with that reason. Without
+    the refusal it differs from greedy even at horizon 1 (the control), and crashes at horizon 4."""
+    from pdvla_generate import support
+
+    model = pg.enable(csm())
+    ids = torch.randint(1, 50, (1, 5), generator=torch.Generator().manual_seed(0))
+    common = dict(input_ids=ids, max_new_tokens=6, min_new_tokens=6, do_sample=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        greedy = model.generate(**common)
+        for horizon in (1, 4):
+            with pytest.raises(ValueError, match="depth decoder"):
+                model.generate(**common, decoding="jacobi", horizon=horizon)
+        monkeypatch.setattr(support, "DEPTH_DECODER", None)
+        assert not torch.equal(model.generate(**common, decoding="jacobi", horizon=1), greedy)
+
+
+def flaubert() -> torch.nn.Module:
+    config = transformers.FlaubertConfig(vocab_size=96, emb_dim=32, n_layers=2, n_heads=2, causal=False)
+    torch.manual_seed(0)
+    model = transformers.FlaubertWithLMHeadModel(config).eval()
+    with torch.no_grad():
+        for parameter in model.parameters():
+            if parameter.dim() > 1:
+                parameter.mul_(4.0)
+    return pg.enable(model)
+
+
+def test_flaubert_is_found_bidirectional_and_decoded_one_token_per_pass(monkeypatch):
+    """XLM's code under another name, bidirectional: the causality probe must see it although its low ids are
+    special tokens (2 is its padding). A probe on ids 1-5 took it for causal: tokens differed from step 1."""
+    from pdvla_generate import support
+
+    model = flaubert()
+    for ids in prompts(model, 2):
+        assert_falls_back(model, ids, "not causal", horizon=NEW_TOKENS)
+    low = flaubert()
+    monkeypatch.setattr(support, "_probe_ids", lambda vocab_size: torch.tensor([[1, 2, 3, 4], [1, 2, 3, 5]]))
+    assert support.is_causal(low), "the control: the old probe took Flaubert for causal"
+
+
+def mllama() -> tuple[torch.nn.Module, dict]:
+    """A tiny Mllama with an image of two tiles, its cross-attention in text layer 1, and sharpened weights."""
+    if not hasattr(transformers, "MllamaForConditionalGeneration"):
+        pytest.skip(f"transformers {transformers.__version__} has no Mllama")
+    vision = dict(hidden_size=16, num_hidden_layers=2, num_global_layers=1, num_attention_heads=2, intermediate_size=32,
+                  vision_output_dim=32, image_size=28, patch_size=14, max_num_tiles=2, intermediate_layers_indices=[0],
+                  supported_aspect_ratios=[[1, 1], [1, 2]])  # fmt: skip
+    text = dict(vocab_size=99, hidden_size=32, num_hidden_layers=2, num_attention_heads=2, num_key_value_heads=2,
+                intermediate_size=64, cross_attention_layers=[1], pad_token_id=0, bos_token_id=1,
+                eos_token_id=2)  # fmt: skip
+    torch.manual_seed(0)
+    model = transformers.MllamaForConditionalGeneration(
+        transformers.MllamaConfig(vision_config=vision, text_config=text, image_token_index=98)
+    ).eval()
+    with torch.no_grad():
+        for parameter in model.parameters():
+            if parameter.dim() > 1:
+                parameter.mul_(4.0)
+    generator = torch.Generator().manual_seed(0)
+    ids = torch.randint(3, 90, (1, 7), generator=generator)
+    ids[:, 1] = 98
+    inputs = dict(input_ids=ids, attention_mask=torch.ones_like(ids), pixel_values=torch.randn(1, 1, 2, 3, 28, 28),
+                  aspect_ratio_ids=torch.tensor([[1]]), aspect_ratio_mask=torch.tensor([[[1, 1]]]),
+                  cross_attention_mask=torch.ones(1, 7, 1, 2, dtype=torch.long))  # fmt: skip
+    return pg.enable(model), inputs
+
+
+def test_mllama_cross_attention_layers_are_not_rolled_back(monkeypatch):
+    """Mllama's cache holds the image's keys in its cross-attention layers: a roll-back that crops them as if they
+    were the sequence's crashed every window of more than one token (the control)."""
+    from pdvla_generate import jacobi
+
+    model, inputs = mllama()
+    for horizon in (1, 4, NEW_TOKENS):
+        assert_same(decode(model, **inputs), decode(model, **inputs, decoding="jacobi", horizon=horizon, seed=0))
+    monkeypatch.setattr(jacobi, "mark_cross_attention", lambda cache, model: None)
+    with pytest.raises(pg.UnsupportedModelError):
+        decode(model, **inputs, decoding="jacobi", horizon=4, seed=0)
+
+
+def fsmt() -> torch.nn.Module:
+    config = transformers.FSMTConfig(
+        langs=["en", "de"], src_vocab_size=96, tgt_vocab_size=96, d_model=32, encoder_layers=1, decoder_layers=2,
+        encoder_attention_heads=2, decoder_attention_heads=2, encoder_ffn_dim=64, decoder_ffn_dim=64, num_beams=1,
+        pad_token_id=1, bos_token_id=0, eos_token_id=2, decoder_start_token_id=2,
+    )  # fmt: skip
+    torch.manual_seed(0)
+    model = transformers.FSMTForConditionalGeneration(config).eval()
+    with torch.no_grad():
+        for parameter in model.parameters():
+            if parameter.dim() > 1:
+                parameter.mul_(4.0)
+    return pg.enable(model.double())
+
+
+def test_fsmt_decodes_one_token_per_pass_and_differs_without(monkeypatch):
+    """FSMT's cached decoder forward builds no causal mask: a window's tokens see later guesses (found in float64,
+    logits 0.25 off at horizon 4). One token per pass with a warning; without the fallback it differs."""
+    from pdvla_generate import support
+
+    model = fsmt()
+    ids = prompts(model, 1)[0]
+    assert_falls_back(model, ids, "no causal mask", horizon=4)
+    monkeypatch.delitem(support.FALLBACK, "fsmt")
+    with pytest.raises(AssertionError):
+        assert_same(decode(model, ids), decode(model, ids, decoding="jacobi", horizon=NEW_TOKENS, seed=0))

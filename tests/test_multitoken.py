@@ -10,6 +10,7 @@ none can fall back to the one-token case unnoticed.
 
 from __future__ import annotations
 
+import itertools
 import warnings
 
 import pytest
@@ -333,3 +334,128 @@ def test_static_cache_left_as_autoregressive_decoding_leaves_it():
         if not hasattr(layer, "crop"):  # 4.57, 5.5: roll-back zeroes the rejected slots (4.57 counts non-zero ones)
             assert not layer.keys[..., length:, :].any() and not layer.values[..., length:, :].any()
             assert not keys[..., length:, :].any(), "AR leaves the slots past its length empty"
+
+
+# ------------------------------------------------------------------------------------------------
+# batches whose passes commit several tokens: stop strings, several EOS ids, finished rows, fixed tokens
+# (each one caught a planted bug that the single-row and random-guess tests let through: see
+# scripts/mutation_check.py)
+# ------------------------------------------------------------------------------------------------
+
+
+def _ends(ar, prompt: int, n: int) -> list[int | None]:
+    """Per row, the generated index of its last real token (None: it ran to the ``n``-th token)."""
+    ends = []
+    for row in ar.sequences[:, prompt:]:
+        last = int((row != PAD_TOKEN_ID).nonzero().view(-1)[-1])
+        ends.append(None if last == n - 1 else last)
+    return ends
+
+
+def test_stop_strings_end_a_tokens_only_batch_inside_multi_token_passes():
+    """Tokens only (the token-by-token commit, since a stop string is no EOS id), three rows, each stopped by a
+    stop string of its own inside a pass that agreed on more: nothing after the last row's stop is emitted."""
+    from test_processors import _tokenizer
+
+    m = model("llama")
+    kwargs = inputs(m, seed=25, batch_size=3, prompt_len=9, padding=True)
+    prompt = kwargs["input_ids"].shape[1]
+    tok = _tokenizer(m.config.vocab_size)
+    free = free_run(m, kwargs, 30)
+    options = {"tokenizer": tok, "do_sample": False, "return_dict_in_generate": True}
+    for at in itertools.product((8, 5, 11, 3), (14, 9, 17, 6), (11, 20, 7, 15)):
+        stops = ["".join(tok.convert_ids_to_tokens([int(free[r, a]), int(free[r, a + 1])])) for r, a in enumerate(at)]
+        ar = m.generate(**kwargs, max_new_tokens=30, **options, stop_strings=stops)
+        ends = _ends(ar, prompt, 30)
+        if None not in ends and len(set(ends)) == 3 and max(ends) < 28:
+            break
+    assert None not in ends and len(set(ends)) == 3 and max(ends) < 28, "every row must stop early, apart"
+    options["stop_strings"] = stops
+    wrong = [(3, 20), (5, 17), (2, 9)]
+    oracle = NearAnswer(answer_of(ar, prompt, 30), prompt, wrong, m.config.vocab_size)
+    jac = m.generate(**kwargs, max_new_tokens=30, **options, decoding="jacobi", **oracle.options())
+    assert same(ar, jac) and not jac.jacobi.per_row
+    assert_commits(jac, expected_commits(wrong, 30, 30, ends))
+
+
+def _two_eos_ids(m, kwargs):
+    """Two EOS ids that end rows 0 and 1 at different steps and row 2 never, and an id that never occurs."""
+    free = free_run(m, kwargs, 30)
+    for a, b in ((x, y) for x in range(4, 12) for y in range(12, 24)):
+        ids = [int(free[0, a]), int(free[1, b])]
+        ends = [min((e for e in (first_index(free[r : r + 1], i)[0] for i in ids) if e is not None), default=None)
+                for r in range(3)]  # fmt: skip
+        if ends[0] == a and ends[1] == b and ends[2] is None:
+            unused = next(t for t in range(3, m.config.vocab_size) if not bool((free == t).any()))
+            return [unused, *ids], ends
+    raise AssertionError("no pair of EOS ids ends the rows apart: pick another seed")
+
+
+@pytest.mark.parametrize("per_row", [True, False])
+def test_several_eos_ids_end_rows_inside_multi_token_passes(per_row):
+    """eos_token_id as a list whose first id never occurs: rows end at the second and third, inside passes that
+    commit several tokens, jointly and row by row (the vectorised commit must look at every id)."""
+    m = model("llama")
+    kwargs = inputs(m, seed=27, batch_size=3, prompt_len=9, padding=True)
+    eos, ends = _two_eos_ids(m, kwargs)
+    wrong = [(3,), (6, 20), (4, 13)]
+    tokens_only = {"do_sample": False, "return_dict_in_generate": True, "eos_token_id": eos}
+    ar = m.generate(**kwargs, max_new_tokens=30, **tokens_only)
+    prompt = kwargs["input_ids"].shape[1]
+    oracle = NearAnswer(answer_of(ar, prompt, 30), prompt, wrong, m.config.vocab_size)
+    jac = m.generate(**kwargs, max_new_tokens=30, **tokens_only, decoding="jacobi", per_row=per_row,
+                     **oracle.options())  # fmt: skip
+    assert same(ar, jac) and jac.jacobi.per_row == per_row
+    tokens = jac.sequences[:, prompt:]
+    assert all(bool((tokens[r, e + 1 :] == PAD_TOKEN_ID).all()) for r, e in enumerate(ends) if e is not None)
+    if not per_row:
+        assert_commits(jac, expected_commits(wrong, 30, 30, ends))
+
+
+@pytest.mark.parametrize("scores", [False, True])
+def test_finished_rows_do_not_hold_back_the_later_blocks_of_a_joint_batch(scores):
+    """Blocks of 8: a row that ended in the first block guesses real tokens (not padding) in every later block;
+    the joint batch must still commit what the unfinished rows agree on, as if that row guessed nothing."""
+    m, kwargs, eos, ends = _batch_with_staggered_eos("llama")
+    done = min((r for r, e in enumerate(ends) if e is not None), key=lambda r: ends[r])
+    assert ends[done] < 7, "the row must end inside the first block"
+    wrong = [tuple(range(ends[done] + 2, 30)) if r == done else (3, 19) for r in range(3)]
+    options = GREEDY if scores else {"do_sample": False, "return_dict_in_generate": True}
+    prompt = kwargs["input_ids"].shape[1]
+    ar = m.generate(**kwargs, max_new_tokens=30, **options, eos_token_id=eos)
+    oracle = NearAnswer(answer_of(ar, prompt, 30), prompt, wrong, m.config.vocab_size)
+    jac = m.generate(**kwargs, max_new_tokens=30, **options, eos_token_id=eos, decoding="jacobi", horizon=8,
+                     per_row=False, init=oracle.init)  # fmt: skip
+    assert same(ar, jac)
+    first_passes = [commits[0] for commits in _per_block(jac.jacobi)]
+    assert len(first_passes) == 4 and min(first_passes[1:]) > 1, "the finished row held a later block back"
+
+
+def _per_block(stats) -> list[list[int]]:
+    """The commits of each block's passes."""
+    out, start = [], 0
+    for passes in stats.iterations:
+        out.append(stats.accepted_per_iteration[start : start + passes])
+        start += passes
+    return out
+
+
+def test_fixed_tokens_of_a_joint_batch_with_finished_rows():
+    """The whole answer as the warm start: one pass per block and not one fixed token (nothing was right while
+    an earlier token was wrong), finished rows included; a constant-logits batch fixes a known number."""
+    m, kwargs, eos, ends = _batch_with_staggered_eos("llama")
+    tokens_only = {"do_sample": False, "return_dict_in_generate": True, "eos_token_id": eos, "max_new_tokens": 30}
+    ar = m.generate(**kwargs, **tokens_only)
+    answer = answer_of(ar, kwargs["input_ids"].shape[1], 30)
+    jac = m.generate(**kwargs, **tokens_only, decoding="jacobi", horizon=8, per_row=False, init=answer)
+    assert same(ar, jac) and jac.jacobi.fixed_tokens == 0
+    assert len(jac.jacobi.iterations) == 4 and max(jac.jacobi.iterations) <= 2  # a row's EOS can cost a pass
+
+    constant = pg.enable(constant_logits_model("llama"))
+    token = int(constant.get_output_embeddings().bias.argmax())
+    batch = inputs(constant, seed=22, batch_size=3, prompt_len=6, padding=True)
+    guesses = torch.full((3, 21), token)
+    guesses[:, 6] = token + 1  # wrong at generated index 6: the 14 tokens after it are right before their prefix
+    out = constant.generate(**batch, max_new_tokens=21, do_sample=False, return_dict_in_generate=True,
+                            eos_token_id=[], decoding="jacobi", per_row=False, init=guesses)  # fmt: skip
+    assert out.jacobi.accepted_per_iteration == [6, 14] and out.jacobi.fixed_tokens == 3 * 14

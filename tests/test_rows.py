@@ -315,3 +315,21 @@ def test_rows_that_converged_an_earlier_block_wait_for_it():
     assert same(ar, jac) and jac.jacobi.per_row
     assert all(a >= 1 for a in jac.jacobi.accepted_per_iteration), "every pass commits for the rows it feeds"
     assert len(jac.jacobi.iterations) == 3
+
+
+def test_a_warm_start_gives_each_row_its_own_guesses():
+    """A tensor warm start whose rows differ (each row's answer, wrong at its own cells): row by row each row
+    needs only its own passes, jointly the batch commits exactly the predicted pattern."""
+    m = model("llama")
+    kwargs = inputs(m, seed=11, batch_size=3, prompt_len=9, padding=True)
+    prompt = kwargs["input_ids"].shape[1]
+    ar = m.generate(**kwargs, max_new_tokens=30, **TOKENS)
+    oracle = NearAnswer(answer_of(ar, prompt, 30), prompt, WRONG, m.config.vocab_size)
+    assert not torch.equal(oracle.guesses[0], oracle.guesses[1]), "the rows' guesses must differ"
+    ends = first_index(ar.sequences[:, prompt:], EOS_TOKEN_ID)
+    run = dict(max_new_tokens=30, **TOKENS, decoding="jacobi", init=oracle.guesses, refine=oracle.refine)
+    jac = m.generate(**kwargs, **run)
+    assert same(ar, jac) and jac.jacobi.per_row
+    assert jac.jacobi.forward_passes == row_by_row_passes(WRONG, 30, 30, ends)
+    joint = m.generate(**kwargs, **run, per_row=False)
+    assert same(ar, joint) and joint.jacobi.accepted_per_iteration == expected_commits(WRONG, 30, 30, ends)

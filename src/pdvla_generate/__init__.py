@@ -9,7 +9,7 @@ from .guesses import NgramPool, StepExtrapolation, make_initial_guess
 from .jacobi import accepted_length, jacobi_generate
 from .sampling import GumbelNoise, sampling_processors
 from .static import compiled_ar_kwargs
-from .stats import JacobiDecoderOnlyOutput, JacobiStats
+from .stats import JacobiDecoderOnlyOutput, JacobiEncoderDecoderOutput, JacobiStats
 from .support import UnsupportedModelError
 
 __version__ = "0.1.0"
@@ -24,6 +24,7 @@ __all__ = [
     "GuessHeadError",
     "GumbelNoise",
     "JacobiDecoderOnlyOutput",
+    "JacobiEncoderDecoderOutput",
     "JacobiGenerationMixin",
     "JacobiStats",
     "NgramPool",

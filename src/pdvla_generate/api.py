@@ -10,6 +10,7 @@ windows on their ``language_model``; ``enable`` detects them or takes ``block_fo
 
 from __future__ import annotations
 
+import functools
 import types
 from typing import Any
 
@@ -19,6 +20,7 @@ from transformers.generation.stopping_criteria import StoppingCriteriaList
 from .jacobi import JACOBI_KWARGS, jacobi_generate
 from .openvla import language_model_generate, select_block_forward
 from .stats import last_stats
+from .support import UnsupportedModelError
 
 __all__ = [
     "DECODINGS",
@@ -66,7 +68,27 @@ def generate(
         raise ValueError("decoding='jacobi' sets custom_generate itself; do not pass both")
     if select_block_forward(model, block_forward) == "language_model":
         return language_model_generate(model, *args, **_stop_strings_as_criteria(model, kwargs))
-    return stock(*args, custom_generate=jacobi_generate, **_stop_strings_as_criteria(model, kwargs))
+    ran: list[bool] = []
+    result = stock(*args, custom_generate=_tracked(ran), **_stop_strings_as_criteria(model, kwargs))
+    if not ran:
+        raise UnsupportedModelError(
+            f"{type(model).__name__}.generate is its own decoding loop and ignored transformers' custom_generate "
+            "hook, so decoding='jacobi' did not run (the result was its stock output). Use "
+            "decoding='autoregressive'."
+        )
+    return result
+
+
+def _tracked(ran: list[bool]) -> Any:
+    """:func:`jacobi_generate` that notes it ran: a class whose own generate drops the hook must not pass
+    its stock output off as Jacobi's (Dia, DiffusionGemma). ``wraps`` keeps the signature generate reads."""
+
+    @functools.wraps(jacobi_generate)
+    def run(*args: Any, **kwargs: Any) -> Any:
+        ran.append(True)
+        return jacobi_generate(*args, **kwargs)
+
+    return run
 
 
 def _stop_strings_as_criteria(model: Any, kwargs: dict) -> dict:
@@ -149,13 +171,21 @@ def _with_enable_hint(validate: Any) -> Any:
     """Wrap generate's keyword check so that ``decoding=`` on a model never enabled says what to do.
 
     Only the error message changes: a stock model's generate rejects ``decoding`` with "model_kwargs are
-    not used by the model", which does not mention :func:`enable`.
+    not used by the model", which does not mention :func:`enable`; an enabled model whose class has a
+    generate of its own (Musicgen) rejects the ``custom_generate`` that :func:`enable` passed, which no
+    keyword of the caller's can fix.
     """
 
     def checked(self: Any, model_kwargs: dict[str, Any]) -> Any:
         try:
             return validate(self, model_kwargs)
         except ValueError as err:
+            hook = model_kwargs.get("custom_generate")
+            if getattr(hook, "__wrapped__", hook) is jacobi_generate:  # enabled; the class's generate has no hook
+                raise UnsupportedModelError(
+                    f"{err}\n{type(self).__name__}.generate is its own and does not take transformers' "
+                    "custom_generate hook, so decoding='jacobi' cannot run on it; use decoding='autoregressive'."
+                ) from err
             ours = [k for k in ("decoding", *JACOBI_KWARGS) if k in model_kwargs]
             if not ours:
                 raise

@@ -18,8 +18,10 @@ __all__ = [
     "CacheRollbackError",
     "cache_length",
     "holds_recurrent_state",
+    "is_cross_attention",
     "is_legacy",
     "is_sliding",
+    "mark_cross_attention",
     "prepare_for_rollback",
     "rollback",
 ]
@@ -85,6 +87,21 @@ def prepare_for_rollback(cache: Any, max_length: int, window: int = 1) -> bool:
     return True
 
 
+def mark_cross_attention(cache: Any, model: Any) -> None:
+    """Mark the layers that hold cross-attention states (Mllama's image keys, listed in its text config's
+    ``cross_attention_layers``): their length is the image's, not the sequence's, so roll-back leaves them whole."""
+    config = model.config.get_text_config() if hasattr(model.config, "get_text_config") else model.config
+    layers = _layers(cache)
+    for index in getattr(config, "cross_attention_layers", None) or ():
+        if 0 <= int(index) < len(layers):
+            layers[int(index)].pdvla_cross_attention = True
+
+
+def is_cross_attention(layer: Any) -> bool:
+    """A layer :func:`mark_cross_attention` marked."""
+    return bool(getattr(layer, "pdvla_cross_attention", False))
+
+
 def cache_length(cache: Any) -> int:
     """Number of positions the cache holds."""
     if is_legacy(cache):
@@ -138,6 +155,8 @@ def _rollback_layer(layer: Any, current: int, keep: int) -> None:
     drop = current - keep
     if hasattr(layer, "keys") and layer.keys is None:
         return  # never written: a model that keeps no cache re-reads the whole sequence (OpenAI GPT)
+    if is_cross_attention(layer):
+        return  # the image's keys and values: no guess was written there
     if _is_recurrent(layer) and drop:
         _check_history(layer, drop)
     if hasattr(layer, "crop"):

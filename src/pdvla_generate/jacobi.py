@@ -17,7 +17,7 @@ import torch
 from transformers.generation.logits_process import LogitsProcessorList
 from transformers.generation.stopping_criteria import StoppingCriteriaList
 
-from .cache import cache_length, prepare_for_rollback, rollback
+from .cache import cache_length, mark_cross_attention, prepare_for_rollback, rollback
 from .compat import cache_key, extend_kwargs, output_cache, prefill, window_inputs
 from .fixed_point import Output, accepted_length, emit_first, solve_blocks
 from .guesses import InitialGuess, InitSpec, PrefillGuess, Refiner, make_initial_guess, prefill_hidden
@@ -33,7 +33,7 @@ from .static import (
     static_cache,
     static_failures,
 )
-from .stats import JacobiDecoderOnlyOutput, JacobiStats, remember
+from .stats import JacobiDecoderOnlyOutput, JacobiStats, output_class, remember
 from .support import check_support, fall_back, no_cache_message, supported_horizon, window_errors
 from .width import PassCost, WidthPolicy, known_policy, width_policy
 
@@ -76,6 +76,13 @@ def check_generation_config(generation_config: Any) -> None:
         )
     if getattr(generation_config, "num_return_sequences", 1) not in (None, 1):
         raise ValueError("greedy decoding returns one sequence per prompt: set num_return_sequences=1")
+    asked = [name for name in ("output_attentions", "output_hidden_states") if getattr(generation_config, name, False)]
+    if asked and generation_config.return_dict_in_generate:
+        raise ValueError(
+            f"decoding='jacobi' returns sequences, scores and logits, not {' or '.join(asked)}: its passes compute "
+            "them over guesses and rolled-back positions, not one step per token as greedy does. Drop "
+            f"{', '.join(asked)}, or use decoding='autoregressive' (the same tokens, with them)."
+        )
 
 
 def check_refine(refine: Any) -> None:
@@ -220,6 +227,7 @@ def jacobi_generate(
         model_kwargs.pop("logits_to_keep", None)
         cache = output_cache(outputs)
         model_kwargs[key] = cache if cache is not None else model_kwargs[key]
+        mark_cross_attention(model_kwargs[key], model)
         past = cache_length(model_kwargs[key])
         emit_first(out, logits_processor, outputs.logits[:, -1])
         vocab_size = outputs.logits.shape[-1]
@@ -329,7 +337,7 @@ def greedy_loop(
     if isinstance(result, torch.Tensor):
         return result
     fields_ = {name: getattr(result, name) for name in result.__dataclass_fields__ if hasattr(result, name)}
-    return JacobiDecoderOnlyOutput(**fields_, jacobi=stats)
+    return output_class(model)(**fields_, jacobi=stats)
 
 
 def decode_blocks(
@@ -380,7 +388,7 @@ def finish(
     remember(model, stats)
     if not generation_config.return_dict_in_generate:
         return out.ids
-    return _as_output(out, cache, key, stats)
+    return _as_output(output_class(model), out, cache, key, stats)
 
 
 def _pad_id(generation_config: Any) -> int | None:
@@ -395,8 +403,8 @@ def _pad_id(generation_config: Any) -> int | None:
     return None
 
 
-def _as_output(out: Output, cache: Any, key: str, stats: JacobiStats) -> JacobiDecoderOnlyOutput:
-    names = JacobiDecoderOnlyOutput.__dataclass_fields__
+def _as_output(kind: type, out: Output, cache: Any, key: str, stats: JacobiStats) -> JacobiDecoderOnlyOutput:
+    names = kind.__dataclass_fields__
     cache_field = next((name for name in (key, "past_key_values", "cache") if name in names), None)
     extra = {cache_field: cache} if cache_field else {}
-    return JacobiDecoderOnlyOutput(sequences=out.ids, scores=out.scores, logits=out.logits, jacobi=stats, **extra)
+    return kind(sequences=out.ids, scores=out.scores, logits=out.logits, jacobi=stats, **extra)

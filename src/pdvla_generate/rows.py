@@ -25,7 +25,7 @@ import transformers
 from packaging.version import Version
 from transformers.generation.logits_process import LogitsProcessorList
 
-from .cache import cache_length, holds_recurrent_state, is_sliding, rollback
+from .cache import cache_length, holds_recurrent_state, is_cross_attention, is_sliding, rollback
 from .compat import forward_takes, multimodal_rope, window_inputs
 from .fixed_point import Output, accepted_length, process_window
 from .guesses import InitialGuess, Refiner
@@ -181,7 +181,7 @@ class RowForward:
             return
         order = torch.sort(self.mask, dim=1, stable=True)  # holes first, kept slots after, in their order
         index = order.indices[:, self.slots - longest :]
-        for layer in self.cache.layers:
+        for layer in (layer for layer in self.cache.layers if not is_cross_attention(layer)):
             layer.keys = _gather_slots(layer.keys, index)
             layer.values = _gather_slots(layer.values, index)  # its own width: latent attention's differs
         self.mask = order.values[:, self.slots - longest :].contiguous()

@@ -6,7 +6,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import torch
-from transformers.generation.utils import GenerateDecoderOnlyOutput
+from transformers.generation.utils import GenerateDecoderOnlyOutput, GenerateEncoderDecoderOutput
 
 __all__ = ["JacobiStats", "JacobiDecoderOnlyOutput", "count_fixed", "last_stats", "remember"]
 
@@ -61,6 +61,19 @@ class JacobiDecoderOnlyOutput(GenerateDecoderOnlyOutput):
     """``GenerateDecoderOnlyOutput`` plus ``jacobi``, the :class:`JacobiStats` of the call."""
 
     jacobi: JacobiStats | None = None
+
+
+@dataclass
+class JacobiEncoderDecoderOutput(GenerateEncoderDecoderOutput):
+    """``GenerateEncoderDecoderOutput`` plus ``jacobi``: what greedy returns for an encoder-decoder, and the stats."""
+
+    jacobi: JacobiStats | None = None
+
+
+def output_class(model: object) -> type:
+    """The generate output an encoder-decoder or a decoder-only model returns, with the Jacobi stats."""
+    config = getattr(model, "config", None)
+    return JacobiEncoderDecoderOutput if getattr(config, "is_encoder_decoder", False) else JacobiDecoderOnlyOutput
 
 
 def count_fixed(last_change: torch.Tensor, valid: torch.Tensor) -> int:

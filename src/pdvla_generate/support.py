@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import inspect
+import sys
 import warnings
 from collections.abc import Iterator
 from typing import Any
@@ -67,7 +68,17 @@ REFUSED = {
         "post-processes generate's output into segments and timestamps, which a Jacobi result does not carry; "
         "its long-form decoding is not greedy decoding of one block"
     ),
+    "higgs_audio_v2": (
+        "feeds and emits frames of audio codebooks under a delay pattern (input_ids [batch, tokens, codebooks]), "
+        "which a window of single-token guesses cannot stand for"
+    ),
 }
+
+# a step that runs a second decoder to emit a frame of audio codebooks (CSM, Moshi): generate's text step is
+# only half of it, so a window of text guesses verified by the backbone is not what greedy decoding does
+DEPTH_DECODER = (
+    "runs a depth decoder inside every step to emit a frame of audio codebooks, which guessed windows cannot verify"
+)
 
 FALLBACK = {
     "zamba": (
@@ -81,6 +92,10 @@ FALLBACK = {
     "xlm": (
         "its cached forward treats a multi-token window on a warm cache differently from one-token steps "
         "(greedy tokens differ from horizon 2 on, measured on transformers 4.57-5.27)"
+    ),
+    "fsmt": (
+        "its cached forward builds no causal mask over the decoder tokens it is given, so the tokens of a "
+        "multi-token window see the guesses after them"
     ),
     "prophetnet": (
         "its cached forward accepts one decoder token at a time (it asserts that a window on a warm cache has length 1)"
@@ -114,6 +129,16 @@ NOT_CAUSAL = (
 _CAUSAL = "_pdvla_is_causal"
 
 
+def _probe_ids(vocab_size: int) -> torch.LongTensor:
+    """Two 4-token texts that differ in the last token, from the middle of the vocabulary: the lowest ids are
+    often special tokens (Flaubert's 2 is its padding, masked out), which would hide a bidirectional model."""
+    if vocab_size < 16:
+        return torch.tensor([[1, 2, 3, 4], [1, 2, 3, 5]])
+    start = vocab_size // 3
+    prefix = [start, start + 1, start + 2]
+    return torch.tensor([[*prefix, vocab_size // 2], [*prefix, vocab_size // 2 + 1]])
+
+
 @torch.no_grad()
 def is_causal(model: Any) -> bool:
     """Whether a token's logits ignore every later token, probed once per model and remembered on it.
@@ -132,7 +157,7 @@ def is_causal(model: Any) -> bool:
         return True
     try:
         device = next(model.parameters()).device
-        ids = torch.tensor([[1, 2, 3, 4], [1, 2, 3, 5]], device=device)
+        ids = _probe_ids(int(getattr(config, "vocab_size", 0) or 0)).to(device)
         if getattr(model.config, "is_encoder_decoder", False):
             logits = model(input_ids=ids[:, :3], decoder_input_ids=ids, use_cache=False).logits
         else:
@@ -150,9 +175,10 @@ def is_causal(model: Any) -> bool:
 def check_support(model: Any) -> str | None:
     """Raise for a refused family; return why to decode one token per pass (None: full Jacobi)."""
     kind = _model_type(model)
-    if kind in REFUSED:
+    reason = REFUSED.get(kind) or (DEPTH_DECODER if hasattr(model, "depth_decoder") else None)
+    if reason is not None:
         raise ValueError(
-            f"decoding='jacobi' does not support {type(model).__name__} ({kind}): it {REFUSED[kind]}. "
+            f"decoding='jacobi' does not support {type(model).__name__} ({kind}): it {reason}. "
             "Use decoding='autoregressive'."
         )
     if kind in FALLBACK:
@@ -196,10 +222,29 @@ def no_cache_message(model: Any, model_kwargs: dict) -> str:
             "per-token recurrent states and decoding='jacobi' then rolls them back. Upgrade, or use "
             "decoding='autoregressive'."
         )
+    if own := _own_cache_classes(model):
+        return (
+            f"decoding='jacobi' needs the KV cache generate prepares, but {type(model).__name__} builds its own "
+            f"({', '.join(own)}) inside its forward, after generate's preparation, so there is no cache to roll "
+            "rejected guesses back on. Use decoding='autoregressive'."
+        )
     return (
         f"decoding='jacobi' needs a KV cache it can roll back (a transformers Cache), but {type(model).__name__}'s "
         "generate passes none (its state, if any, lives elsewhere, e.g. an RNN state it cannot take back). Jacobi "
         "decoding cannot verify guesses on this model; use decoding='autoregressive'."
+    )
+
+
+def _own_cache_classes(model: Any) -> list[str]:
+    """Cache classes defined in the model's own module (MiniMax's, made in its forward when none is given)."""
+    module = sys.modules.get(type(model).__module__)
+    base = getattr(transformers, "Cache", None)
+    if module is None or base is None:
+        return []
+    return sorted(
+        name
+        for name, value in vars(module).items()
+        if isinstance(value, type) and issubclass(value, base) and value.__module__ == module.__name__
     )
 
 
