@@ -624,7 +624,7 @@ def csm() -> torch.nn.Module:
 
 def test_a_model_with_a_depth_decoder_is_refused_at_every_horizon(monkeypatch):
     """CSM emits a frame of audio codebooks per step through its depth decoder: refused with that reason. Without
-    the refusal it differs from greedy even at horizon 1 (the control), and crashes at horizon 4."""
+    the refusal it differs from greedy even at horizon 1, or crashes (the control)."""
     from pdvla_generate import support
 
     model = pg.enable(csm())
@@ -637,7 +637,11 @@ def test_a_model_with_a_depth_decoder_is_refused_at_every_horizon(monkeypatch):
             with pytest.raises(ValueError, match="depth decoder"):
                 model.generate(**common, decoding="jacobi", horizon=horizon)
         monkeypatch.setattr(support, "DEPTH_DECODER", None)
-        assert not torch.equal(model.generate(**common, decoding="jacobi", horizon=1), greedy)
+        try:
+            unrefused = model.generate(**common, decoding="jacobi", horizon=1)
+        except RuntimeError:  # 4.57: a shape error in its depth decoder's step
+            return
+        assert not torch.equal(unrefused, greedy)
 
 
 def flaubert() -> torch.nn.Module:
@@ -673,7 +677,7 @@ def mllama() -> tuple[torch.nn.Module, dict]:
                   supported_aspect_ratios=[[1, 1], [1, 2]])  # fmt: skip
     text = dict(vocab_size=99, hidden_size=32, num_hidden_layers=2, num_attention_heads=2, num_key_value_heads=2,
                 intermediate_size=64, cross_attention_layers=[1], pad_token_id=0, bos_token_id=1,
-                eos_token_id=2)  # fmt: skip
+                eos_token_id=2, rope_scaling={"rope_type": "default"})  # fmt: skip
     torch.manual_seed(0)
     model = transformers.MllamaForConditionalGeneration(
         transformers.MllamaConfig(vision_config=vision, text_config=text, image_token_index=98)
@@ -693,15 +697,22 @@ def mllama() -> tuple[torch.nn.Module, dict]:
 
 def test_mllama_cross_attention_layers_are_not_rolled_back(monkeypatch):
     """Mllama's cache holds the image's keys in its cross-attention layers: a roll-back that crops them as if they
-    were the sequence's crashed every window of more than one token (the control)."""
+    were the sequence's crashes or changes the output of windows of more than one token (the control). Its
+    cross-attention mask gains a row per token, as its own generate extends it."""
     from pdvla_generate import jacobi
 
     model, inputs = mllama()
     for horizon in (1, 4, NEW_TOKENS):
         assert_same(decode(model, **inputs), decode(model, **inputs, decoding="jacobi", horizon=horizon, seed=0))
+    if Version(transformers.__version__) < Version("5"):
+        return  # 4.57's crop leaves cross-attention layers alone itself: no control to show
     monkeypatch.setattr(jacobi, "mark_cross_attention", lambda cache, model: None)
-    with pytest.raises(pg.UnsupportedModelError):
-        decode(model, **inputs, decoding="jacobi", horizon=4, seed=0)
+    try:
+        unmarked = decode(model, **inputs, decoding="jacobi", horizon=4, seed=0)
+    except pg.UnsupportedModelError:  # a shape error in the next pass
+        return
+    with pytest.raises(AssertionError):
+        assert_same(decode(model, **inputs), unmarked)
 
 
 def fsmt() -> torch.nn.Module:
@@ -719,14 +730,19 @@ def fsmt() -> torch.nn.Module:
     return pg.enable(model.double())
 
 
+@pytest.mark.skipif(Version(transformers.__version__) < Version("5"), reason="4.x FSMT's own greedy fails on a cache")
 def test_fsmt_decodes_one_token_per_pass_and_differs_without(monkeypatch):
     """FSMT's cached decoder forward builds no causal mask: a window's tokens see later guesses (found in float64,
     logits 0.25 off at horizon 4). One token per pass with a warning; without the fallback it differs."""
     from pdvla_generate import support
 
     model = fsmt()
-    ids = prompts(model, 1)[0]
+    ids = torch.randint(3, 96, (1, 6), generator=torch.Generator().manual_seed(1))
     assert_falls_back(model, ids, "no causal mask", horizon=4)
     monkeypatch.delitem(support.FALLBACK, "fsmt")
+    try:
+        windows = decode(model, ids, decoding="jacobi", horizon=NEW_TOKENS, seed=0)
+    except pg.UnsupportedModelError:  # 5.5: it returns logits for fewer tokens than the window
+        return
     with pytest.raises(AssertionError):
-        assert_same(decode(model, ids), decode(model, ids, decoding="jacobi", horizon=NEW_TOKENS, seed=0))
+        assert_same(decode(model, ids), windows)

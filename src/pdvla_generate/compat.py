@@ -123,8 +123,9 @@ def extend_kwargs(model_kwargs: dict, n: int, encoder_decoder: bool = False) -> 
     """Per-token inputs extended by ``n`` positions, as ``n`` one-token generate steps would do.
 
     Attention mask: ones (an encoder-decoder's ``attention_mask`` is the encoder's and stays; its
-    ``decoder_attention_mask`` grows); token type ids: the last value repeated (PaliGemma's generated
-    tokens); multimodal token types: zeros (text); position ids: counting on from the last one.
+    ``decoder_attention_mask`` grows); token type ids and Mllama's cross-attention mask: the last value
+    repeated (PaliGemma's generated tokens, the image a generated token sees); multimodal token types:
+    zeros (text); position ids: counting on from the last one.
     """
     if n == 0:
         return model_kwargs
@@ -134,6 +135,8 @@ def extend_kwargs(model_kwargs: dict, n: int, encoder_decoder: bool = False) -> 
         out[name] = torch.cat([mask, mask.new_ones(mask.shape[0], n)], dim=-1)
     if (types := out.get("token_type_ids")) is not None:
         out["token_type_ids"] = torch.cat([types, types[:, -1:].expand(-1, n)], dim=-1)
+    if (cross := out.get("cross_attention_mask")) is not None:  # Mllama's [batch, tokens, images, tiles]
+        out["cross_attention_mask"] = torch.cat([cross, cross[:, -1:].expand(-1, n, *cross.shape[2:])], dim=1)
     if (mm := out.get("mm_token_type_ids")) is not None:
         out["mm_token_type_ids"] = torch.cat([mm, mm.new_zeros(mm.shape[0], n)], dim=-1)
     if (pos := out.get("position_ids")) is not None:

@@ -152,6 +152,8 @@ class _ForwardBlocks:
     def run(self, sequence: torch.LongTensor, r: int, past: int) -> torch.Tensor:
         with window_errors(self.model, r):
             step = self.model(**window_inputs(self.model, sequence, r, past, self.kwargs), return_dict=True)
+            if step.logits.shape[1] < r:  # a forward that reads only the last token of what it is given
+                raise RuntimeError(f"it returned logits for {step.logits.shape[1]} of the {r} tokens fed")
         return step.logits[:, -r:]
 
     def keep(self, past: int, fed: int, kept: int) -> None:

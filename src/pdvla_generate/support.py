@@ -158,10 +158,11 @@ def is_causal(model: Any) -> bool:
     try:
         device = next(model.parameters()).device
         ids = _probe_ids(int(getattr(config, "vocab_size", 0) or 0)).to(device)
+        uncached = {"use_cache": False} if "use_cache" in inspect.signature(model.forward).parameters else {}
         if getattr(model.config, "is_encoder_decoder", False):
-            logits = model(input_ids=ids[:, :3], decoder_input_ids=ids, use_cache=False).logits
+            logits = model(input_ids=ids[:, :3], decoder_input_ids=ids, **uncached).logits
         else:
-            logits = model(input_ids=ids, use_cache=False).logits
+            logits = model(input_ids=ids, **uncached).logits  # Flaubert on 4.57 takes no use_cache
     except Exception:  # noqa: BLE001 - a model that needs more than text to run; see the docstring
         causal = True
     else:
