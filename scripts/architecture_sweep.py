@@ -41,8 +41,8 @@ from tqdm.auto import tqdm
 from transformers.models.auto import modeling_auto
 
 import pdvla_generate as pg
-from pdvla_generate.bench.machine import machine_info, pin_threads
 from pdvla_generate.io import atomic_write_json, atomic_write_text
+from pdvla_generate.machine import machine_info, pin_threads
 
 MAPPINGS = (
     "MODEL_FOR_CAUSAL_LM_MAPPING_NAMES",

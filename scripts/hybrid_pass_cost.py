@@ -20,9 +20,9 @@ import torch
 import transformers
 
 import pdvla_generate as pg
-from pdvla_generate.bench.machine import machine_info, pin_threads
 from pdvla_generate.bench.tables import markdown_rows
 from pdvla_generate.io import atomic_write_json, atomic_write_text
+from pdvla_generate.machine import machine_info, pin_threads
 
 WIDTHS = dict(vocab_size=512, hidden_size=256, num_hidden_layers=4, num_attention_heads=4, num_key_value_heads=2,
               head_dim=64, intermediate_size=512)  # fmt: skip

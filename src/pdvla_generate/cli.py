@@ -6,6 +6,8 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
+from .help_listing import listing
+
 COMMANDS = {
     "bench": "decoding-speed benchmarks (pdvla bench --help lists its subcommands)",
     "demo": "Jacobi against greedy generate on tiny built-in models, token for token",
@@ -13,12 +15,6 @@ COMMANDS = {
     "sim": "LeRobot + MuJoCo: record, train, evaluate, the closed-loop demo (needs .venv-sim)",
     "deploy": "LeRobot's deployment tools: the sim robot, the policy server, the benchmark (needs .venv-sim)",
 }
-
-
-def listing(commands: dict[str, str], prefix: str = "") -> str:
-    """One aligned line per command and what it does, for help texts."""
-    width = max(len(prefix + name) for name in commands) + 2
-    return "\n".join(f"  {prefix + name:{width}s}{what}" for name, what in commands.items())
 
 
 def usage() -> str:

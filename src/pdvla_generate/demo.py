@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import torch
 
 from .bench.generic import Setting, markdown_table, run_benchmark
-from .bench.machine import machine_info, pin_threads
+from .machine import machine_info, pin_threads
 from .tiny import ARCHITECTURES, build_tiny_model, constant_logits_model, tiny_inputs
 
 

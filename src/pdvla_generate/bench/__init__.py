@@ -12,9 +12,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from .machine import machine_info, pin_threads
+from ..help_listing import listing
+from ..machine import pin_threads
 
-__all__ = ["SUBCOMMANDS", "machine_info", "main"]
+__all__ = ["SUBCOMMANDS", "main"]
 
 SUBCOMMANDS = {
     "vla": "the trained VLA on replayed observations: AR, Jacobi, prompt lookup, assisted (the default)",
@@ -29,8 +30,6 @@ SUBCOMMANDS = {
 
 
 def overview() -> str:
-    from ..cli import listing
-
     return f"subcommands (pdvla bench <subcommand> --help for its options):\n{listing(SUBCOMMANDS, 'pdvla bench ')}"
 
 

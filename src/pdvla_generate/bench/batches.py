@@ -24,9 +24,9 @@ import torch
 from tqdm.auto import tqdm
 
 from ..io import atomic_write_json, atomic_write_text
+from ..machine import machine_info, timed
 from ..shipped import checkpoint_path, display_path
 from ..sim.cli import dataset_root
-from .machine import machine_info, timed
 from .tables import markdown_rows, ratio, yes_no
 from .vla import Observation, load_policy, replay_observations
 

@@ -25,9 +25,9 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..io import atomic_write_json, atomic_write_text
+from ..machine import machine_info
 from ..shipped import checkpoint_path, display_path
 from .batches import batch_sizes
-from .machine import machine_info
 from .tables import markdown_rows, ratio, yes_no
 
 __all__ = ["SETTINGS", "main", "markdown_table", "run"]

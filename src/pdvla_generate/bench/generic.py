@@ -18,7 +18,7 @@ from tqdm.auto import tqdm
 
 from ..api import enable
 from ..io import atomic_write_json, atomic_write_text
-from .machine import machine_info, timed
+from ..machine import machine_info, timed
 
 __all__ = ["Setting", "run_benchmark", "markdown_table", "main"]
 

@@ -19,8 +19,8 @@ from typing import Any
 import torch
 
 from ..io import atomic_write_json, atomic_write_text
+from ..machine import machine_info
 from ..shipped import checkpoint_path, display_path
-from .machine import machine_info
 from .overhead import decoders, measure, vla_inputs
 from .scaling import BLOCKS, _causal_lm_forward, llama_7b_shaped, pass_cost
 

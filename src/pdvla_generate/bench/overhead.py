@@ -21,8 +21,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from pdvla_generate.bench.machine import machine_info, pin_threads, timed
 from pdvla_generate.io import atomic_write_json, atomic_write_text
+from pdvla_generate.machine import machine_info, pin_threads, timed
 from pdvla_generate.shipped import checkpoint_path, display_path
 
 __all__ = ["decoders", "main", "measure"]

@@ -22,7 +22,7 @@ from typing import Any
 import torch
 
 from ..io import atomic_write_json
-from .machine import machine_info, timed
+from ..machine import machine_info, timed
 
 __all__ = ["CAVEAT", "POLICY", "main", "merge_records", "parse_args"]
 

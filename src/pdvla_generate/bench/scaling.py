@@ -25,8 +25,8 @@ from tqdm.auto import tqdm
 from ..cache import rollback
 from ..compat import cache_key
 from ..io import atomic_write_json, atomic_write_text
+from ..machine import machine_info, timed
 from ..shipped import display_path
-from .machine import machine_info, timed
 
 __all__ = [
     "Roofline",

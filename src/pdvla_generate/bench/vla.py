@@ -29,10 +29,10 @@ from tqdm.auto import tqdm
 
 from ..guesses import NgramPool, StepExtrapolation
 from ..io import atomic_write_json, atomic_write_text
+from ..machine import machine_info, timed
 from ..shipped import checkpoint_path, display_path
 from ..sim.cli import dataset_root
 from ..vla.modeling_vla import VLAPolicy, _ForwardClock, shifted_chunk, warm_start_ids
-from .machine import machine_info, timed
 from .methods import Assisted, Context, Decoder, Greedy, Jacobi, PromptLookup
 from .scaling import window_sizes
 

@@ -288,7 +288,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     blocks = [seeds[i : i + args.block] for i in range(0, len(seeds), args.block)]
     jobs = [(mode, block, decoder) for mode in modes for block in blocks for decoder in DECODERS]
 
-    from ..bench.machine import machine_info
+    from ..machine import machine_info
 
     machine = {**machine_info(), "torch_threads": args.threads}
     settings = {"policy": policy.name, "sim": args.sim, "fps": fps, "seeds": seeds, "block": args.block,

@@ -6,7 +6,7 @@ import importlib.util
 import sys
 from collections.abc import Sequence
 
-from ..cli import listing
+from ..help_listing import listing
 
 COMMANDS = {
     "serve": "LeRobot's async policy server, serving pdvla and pi0_fast too (binds 127.0.0.1)",

@@ -533,7 +533,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.set_defaults(run_fn=demo_command)
     args = parser.parse_args(argv)
     if args.command in ("eval", "demo"):
-        from ..bench.machine import pin_threads
+        from ..machine import pin_threads
 
         pin_threads()
     args.run_fn(args)

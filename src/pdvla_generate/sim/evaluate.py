@@ -20,8 +20,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ..bench.machine import machine_info
 from ..io import atomic_save_figure, atomic_write_json, atomic_write_text
+from ..machine import machine_info
 
 __all__ = [
     "EpisodeResult",
