@@ -6,7 +6,7 @@ and writes ``benchmarks/results/sim_eval.{json,md}`` and the PNG plots. Run it i
 
 import sys
 
-from pdvla_generate.shipped import checkpoint_path
+from pdvla_generate.policies import checkpoint_path
 from pdvla_generate.sim.cli import main
 
 SHIPPED = {"so101": checkpoint_path("so101_pdvla_dagger"), "aloha": checkpoint_path("aloha_pdvla")}

@@ -23,7 +23,7 @@ from lerobot.scripts.lerobot_eval import eval_policy
 from lerobot.utils.import_utils import register_third_party_plugins
 
 from pdvla_generate.lerobot import SO101PDVLAEnv
-from pdvla_generate.shipped import checkpoint_path
+from pdvla_generate.policies import checkpoint_path
 from pdvla_generate.sim.evaluate import chunk_compute_s
 
 CHECKPOINT = checkpoint_path("so101_pdvla_dagger")

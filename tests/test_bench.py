@@ -12,15 +12,16 @@ from helpers import inputs, model
 from test_vla import SMALL, synthetic
 
 from pdvla_generate.bench.methods import Assisted, Context, Greedy, Jacobi, PromptLookup
+from pdvla_generate.bench.replay import Observation
 from pdvla_generate.bench.scaling import (
     Roofline,
     chunk_cost,
     interpolate,
     pass_cost,
     projected_speedups,
-    window_sizes,
 )
-from pdvla_generate.bench.vla import Observation, run, summarise, warm_starts, write_report
+from pdvla_generate.bench.speed_report import summarise, write_report
+from pdvla_generate.bench.trials import run, warm_starts, window_sizes
 from pdvla_generate.compat import cache_key
 from pdvla_generate.guesses import NgramPool
 from pdvla_generate.vla import VLAConfig, shifted_chunk

@@ -13,7 +13,7 @@ import pytest
 from pdvla_generate.bench import SUBCOMMANDS
 from pdvla_generate.cli import COMMANDS
 from pdvla_generate.deploy.cli import COMMANDS as DEPLOY_COMMANDS
-from pdvla_generate.shipped import SHIPPED, checkpoint_path, display_path
+from pdvla_generate.policies import SHIPPED, checkpoint_path, display_path
 
 
 def pdvla(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:

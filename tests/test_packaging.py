@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from pdvla_generate.shipped import SHIPPED
+from pdvla_generate.policies import SHIPPED
 
 ROOT = Path(__file__).resolve().parents[1]
 

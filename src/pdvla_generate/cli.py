@@ -39,7 +39,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     elif command == "deploy":
         from .deploy.cli import main as run
     elif command == "checkpoints":
-        from .shipped import main as run
+        from .policies import main as run
     else:
         from .demo import main as run
     run(rest)

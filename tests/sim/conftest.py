@@ -45,7 +45,7 @@ def so101_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def so101_checkpoint(so101_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from pdvla_generate.sim.cli import train_policy
+    from pdvla_generate.sim.train import train_policy
 
     out = tmp_path_factory.mktemp("run")
     return train_policy(so101_dataset, out, steps=30, batch_size=8, vla_overrides=TINY_VLA)

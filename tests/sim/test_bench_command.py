@@ -113,7 +113,7 @@ def test_bench_eval_runs_lerobot_eval_batches(so101_checkpoint: Path, tmp_path: 
 def test_export_arrays_replays_the_same_observations(so101_dataset: Path, tmp_path: Path) -> None:
     """``pdvla sim export-arrays``: the dataset as one .npz, which train_vla reads and ``pdvla bench --dataset``
     replays with the same frames as the LeRobotDataset (so both run on a transformers LeRobot does not pin)."""
-    from pdvla_generate.bench.vla import replay_observations
+    from pdvla_generate.bench.replay import replay_observations
     from pdvla_generate.sim.cli import main as sim_main
     from pdvla_generate.sim.episodes import ENV_STATE, STATE
     from pdvla_generate.vla.train_vla import samples_from_arrays

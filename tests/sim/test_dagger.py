@@ -5,7 +5,7 @@ import pytest
 from lerobot_env_so101.scripted import PickPlaceController
 from lerobot_env_so101.scripted.pick_place import Phase
 
-from pdvla_generate.sim.cli import load_policy
+from pdvla_generate.policies import load_lerobot_policy
 from pdvla_generate.sim.dagger import dagger_episode, mix_actions
 from pdvla_generate.sim.episodes import ACTION, ENV_STATE, STATE
 from pdvla_generate.sim.evaluate import rollout
@@ -93,7 +93,7 @@ def test_mix_actions_picks_by_beta():
 
 
 def test_dagger_rollout_follows_the_policy_and_records_expert_labels(so101_checkpoint):
-    policy = load_policy(so101_checkpoint)
+    policy = load_lerobot_policy(so101_checkpoint)
     env = make_so101_env(32)
     try:
         episode = dagger_episode(policy, env, seed=7, beta=0.0)
@@ -113,7 +113,7 @@ def test_dagger_rollout_follows_the_policy_and_records_expert_labels(so101_check
 
 
 def test_failed_dagger_rollouts_are_kept_and_counted(tmp_path, so101_checkpoint):
-    policy = load_policy(so101_checkpoint)
+    policy = load_lerobot_policy(so101_checkpoint)
     env = make_so101_env(32, max_steps=12)  # too short to succeed
     try:
         summary = record_dataset(

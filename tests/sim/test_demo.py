@@ -7,14 +7,14 @@ import json
 import pytest
 
 from pdvla_generate.lerobot.modeling_pdvla import PDVLAPolicy
-from pdvla_generate.sim import cli, evaluate
+from pdvla_generate.sim import cli, evaluate, tasks
 from pdvla_generate.sim.evaluate import Setting
 from pdvla_generate.sim.so101 import make_so101_env
 
 
 def short_so101(monkeypatch, steps: int = 8) -> None:
-    env = cli.SimEnv("so101", "t", 10, "so101", lambda: make_so101_env(32, max_steps=steps), None)
-    monkeypatch.setitem(cli.ENVS, "so101", lambda: env)
+    env = tasks.SimEnv("so101", "t", 10, "so101", lambda: make_so101_env(32, max_steps=steps), None)
+    monkeypatch.setitem(tasks.ENVS, "so101", lambda: env)
 
 
 def test_settings_run_interleaved_and_keep_their_own_pool(so101_checkpoint, monkeypatch):

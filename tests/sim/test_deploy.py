@@ -35,7 +35,7 @@ from pdvla_generate.deploy.server import (
 )
 from pdvla_generate.deploy.sim_robot import SIM_SPECS, PDVLASimRobot
 from pdvla_generate.lerobot.modeling_pdvla import PDVLAPolicy
-from pdvla_generate.shipped import checkpoint_path
+from pdvla_generate.policies import checkpoint_path
 from pdvla_generate.vla.modeling_vla import shifted_chunk
 
 HERE = Path(__file__).parent

@@ -69,7 +69,7 @@ def test_a_config_asking_for_a_missing_head_fails_clearly(so101_checkpoint: Path
 
 
 def test_shipped_head_fits_its_policy() -> None:
-    from pdvla_generate.shipped import checkpoint_path
+    from pdvla_generate.policies import checkpoint_path
 
     folder = checkpoint_path("so101_pdvla_dagger")
     policy = PDVLAPolicy.from_pretrained(str(folder))

@@ -222,11 +222,11 @@ def test_same_actions_check_can_fail():
 
 
 def test_eval_command_writes_the_results_contract(so101_checkpoint, tmp_path, monkeypatch):
-    from pdvla_generate.sim import cli
+    from pdvla_generate.sim import cli, tasks
     from pdvla_generate.sim.evaluate import RECORD_KEYS
 
-    short = cli.SimEnv("so101", "t", 10, "so101", lambda: make_so101_env(32, max_steps=8), None)
-    monkeypatch.setitem(cli.ENVS, "so101", lambda: short)
+    short = tasks.SimEnv("so101", "t", 10, "so101", lambda: make_so101_env(32, max_steps=8), None)
+    monkeypatch.setitem(tasks.ENVS, "so101", lambda: short)
     cli.main(["eval", "--run", f"so101={so101_checkpoint}", "--episodes", "1", "--out", str(tmp_path)])
     payload = json.loads((tmp_path / "sim_eval.json").read_text())
     assert set(payload) >= {"machine", "runs"} and payload["machine"]["cpu_count"]
@@ -265,7 +265,7 @@ def test_plots_give_each_run_its_own_panel(tmp_path):
 def test_train_can_fine_tune_a_trained_policy(so101_dataset, so101_checkpoint, tmp_path):
     """``pdvla sim train --init-from``: zero steps from a checkpoint export exactly its weights."""
     from pdvla_generate.lerobot.modeling_pdvla import PDVLAPolicy
-    from pdvla_generate.sim.cli import train_policy
+    from pdvla_generate.sim.train import train_policy
 
     folder = train_policy(so101_dataset, tmp_path, steps=0, batch_size=4, init_from=so101_checkpoint)
     start, tuned = PDVLAPolicy.from_pretrained(str(so101_checkpoint)), PDVLAPolicy.from_pretrained(str(folder))

@@ -46,7 +46,7 @@ def test_samples_carry_state_and_action_chunks(so101_dataset):
 
 def test_state_noise_is_on_the_joints_only(so101_dataset):
     """Training noise lines up with the state the samples concatenate: joints noisy, the block's position exact."""
-    from pdvla_generate.sim.cli import pdvla_config
+    from pdvla_generate.sim.train import pdvla_config
 
     dataset = load_lerobot_dataset(so101_dataset)
     joints, block = (dataset.meta.features[k]["shape"][0] for k in (STATE, ENV_STATE))

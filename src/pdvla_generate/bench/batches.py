@@ -25,10 +25,10 @@ from tqdm.auto import tqdm
 
 from ..io import atomic_write_json, atomic_write_text
 from ..machine import machine_info, timed
-from ..shipped import checkpoint_path, display_path
-from ..sim.cli import dataset_root
+from ..policies import checkpoint_path, display_path, load_vla
+from ..sim.options import dataset_root
+from .replay import Observation, replay_observations
 from .tables import markdown_rows, ratio, yes_no
-from .vla import Observation, load_policy, replay_observations
 
 __all__ = ["DECODERS", "main", "markdown_table", "run"]
 
@@ -209,7 +209,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     args = parse_args(argv)
-    policy, state_keys, camera_keys = load_policy(args.policy)
+    policy, state_keys, camera_keys = load_vla(args.policy)
     root = args.dataset
     observations = replay_observations(
         root,

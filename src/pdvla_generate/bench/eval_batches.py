@@ -26,7 +26,7 @@ from tqdm.auto import tqdm
 
 from ..io import atomic_write_json, atomic_write_text
 from ..machine import machine_info
-from ..shipped import checkpoint_path, display_path
+from ..policies import checkpoint_path, display_path
 from .batches import batch_sizes
 from .tables import markdown_rows, ratio, yes_no
 

@@ -20,7 +20,7 @@ import torch
 
 from ..io import atomic_write_json, atomic_write_text
 from ..machine import machine_info
-from ..shipped import checkpoint_path, display_path
+from ..policies import checkpoint_path, display_path, load_vla
 from .overhead import decoders, measure, vla_inputs
 from .scaling import BLOCKS, _causal_lm_forward, llama_7b_shaped, pass_cost
 
@@ -31,12 +31,10 @@ DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 def vla_records(policies: Sequence[str], device: str, dtype: str, rounds: int) -> list[dict[str, Any]]:
     """The four decoders on each shipped policy, or a record of why a policy could not be loaded."""
-    from .vla import load_policy
-
     records = []
     for name in policies:
         try:
-            policy = load_policy(checkpoint_path(name))[0]
+            policy = load_vla(checkpoint_path(name))[0]
         except (SystemExit, ImportError) as err:  # a LeRobot checkpoint without lerobot installed
             records.append({"policy": name, "device": device, "dtype": dtype, "skipped": str(err)})
             continue

@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 
 from pdvla_generate.io import atomic_write_json, atomic_write_text
 from pdvla_generate.machine import machine_info, pin_threads, timed
-from pdvla_generate.shipped import checkpoint_path, display_path
+from pdvla_generate.policies import checkpoint_path, display_path, load_vla
 
 __all__ = ["decoders", "main", "measure"]
 
@@ -134,10 +134,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    from pdvla_generate.bench.vla import load_policy
-
     args = parse_args(argv)
-    policy = load_policy(args.policy)[0]
+    policy = load_vla(args.policy)[0]
     n_tokens = policy.chunk_format.n_action_tokens + 1
     runs = measure(policy.model, vla_inputs(policy), n_tokens, decoders(n_tokens, not args.eager_only), args.rounds)
     report = {"label": args.label, "model": display_path(args.policy), "machine": machine_info(), "runs": runs}

@@ -26,11 +26,10 @@ from ..cache import rollback
 from ..compat import cache_key
 from ..io import atomic_write_json, atomic_write_text
 from ..machine import machine_info, timed
-from ..shipped import display_path
+from ..policies import display_path, load_vla
 
 __all__ = [
     "Roofline",
-    "window_sizes",
     "pass_cost",
     "interpolate",
     "chunk_cost",
@@ -40,24 +39,6 @@ __all__ = [
 ]
 
 BLOCKS = (1, 2, 4, 8, 16, 32, 64, 128)
-
-
-def window_sizes(accepted: Sequence[int], horizon: int, max_new_tokens: int) -> list[int]:
-    """Tokens fed at each Jacobi pass, rebuilt from the tokens each pass committed.
-
-    The first token comes from the prefill; the rest are solved in blocks of ``min(horizon,
-    remaining)``, and a pass over a block with ``s`` tokens solved feeds the last known token plus
-    the ``n - s - 1`` open guesses.
-    """
-    remaining, solved, n, windows = max_new_tokens - 1, 0, 0, []
-    for count in accepted:
-        if solved == 0:
-            n = min(horizon, remaining)
-        windows.append(n - solved)
-        solved += count
-        if solved >= n:
-            remaining, solved = remaining - n, 0
-    return windows
 
 
 def interpolate(cost: Mapping[int, float], width: float) -> float:
@@ -163,9 +144,7 @@ def _causal_lm_forward(model: torch.nn.Module) -> Callable[[torch.LongTensor, An
 
 def _vla_curve(policy_path: Path, blocks: Sequence[int], repeats: int, progress: bool) -> tuple[dict[int, float], int]:
     """The trained VLA's language model on a warm cache of its real prompt length (image + text tokens)."""
-    from .vla import load_policy
-
-    policy, _, _ = load_policy(policy_path)
+    policy, _, _ = load_vla(policy_path)
     images = [[np.zeros((64, 64, 3), np.uint8)] * policy.config.num_images]
     states = np.zeros((1, policy.config.state_dim)) if policy.config.state_dim else None
     prompt = policy.processor(images, ["pick up the block"], states)

@@ -35,7 +35,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..io import atomic_save_figure, atomic_write_json, atomic_write_text
-from ..shipped import display_path
+from ..policies import display_path
 
 __all__ = [
     "DECODERS",
@@ -251,7 +251,7 @@ def _read(path: Path, key: str) -> list:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    from ..shipped import checkpoint_path
+    from ..policies import checkpoint_path
     from .sim_robot import SIM_SPECS
 
     parser = argparse.ArgumentParser(prog="pdvla deploy bench", description=__doc__.split("\n\n")[0])

@@ -19,51 +19,20 @@ import argparse
 import json
 import os
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ..shipped import checkpoint_path, display_path
+from ..policies import checkpoint_path, display_path, load_lerobot_policy, load_vla
+from .options import dataset_root, positive_int
+from .tasks import ENVS, sim_env
+from .train import export_lerobot, train_policy
 
-__all__ = ["ENVS", "SimEnv", "export_lerobot", "main", "pdvla_config", "train_policy"]
+__all__ = ["SHIPPED_CHECKPOINT", "main"]
 
 # The best closed-loop policy (DAgger on the stateless labeller); ``so101_pdvla`` is the behaviour-cloned
 # one that ``pdvla bench`` and the distilled and draft checkpoints come from.
 SHIPPED_CHECKPOINT = checkpoint_path("so101_pdvla_dagger")
-
-
-@dataclass(frozen=True)
-class SimEnv:
-    """How to make, demonstrate and name one simulated task."""
-
-    name: str
-    repo_id: str
-    fps: int
-    robot_type: str
-    make: Callable[..., Any]
-    collect: Callable[..., Any]
-
-
-def _so101() -> SimEnv:
-    from . import so101
-
-    return SimEnv("so101", "pdvla/so101_pick_place", 10, "so101", so101.make_so101_env, so101.collect_so101_episode)
-
-
-def _aloha() -> SimEnv:
-    from . import aloha
-
-    return SimEnv("aloha", "pdvla/aloha_transfer_cube", 50, "aloha", aloha.make_aloha_env, aloha.collect_aloha_episode)
-
-
-ENVS: dict[str, Callable[[], SimEnv]] = {"so101": _so101, "aloha": _aloha}
-
-
-def sim_env(name: str) -> SimEnv:
-    if name not in ENVS:
-        raise SystemExit(f"unknown env {name!r}: use one of {sorted(ENVS)}")
-    return ENVS[name]()
 
 
 # --------------------------------------------------------------------------------------------------
@@ -102,7 +71,7 @@ def dagger_command(args: argparse.Namespace) -> None:
     from .record import record_dataset
 
     env = sim_env(args.env)
-    policy = load_policy(args.policy)
+    policy = load_lerobot_policy(args.policy)
     configure(policy, Setting("jacobi", None, "warm_start", args.n_action_steps))  # the AR actions, faster
     live = env.make(**({"image_size": args.image_size} if args.env == "so101" else {}))
     seeds = range(args.first_seed, args.first_seed + args.episodes)
@@ -119,83 +88,6 @@ def dagger_command(args: argparse.Namespace) -> None:
 # --------------------------------------------------------------------------------------------------
 # train and export
 # --------------------------------------------------------------------------------------------------
-
-
-def train_policy(
-    dataset_roots: str | Path | Sequence[str | Path],
-    out_dir: str | Path,
-    steps: int,
-    chunk_size: int = 5,
-    batch_size: int = 32,
-    lr: float = 1e-3,
-    weight_decay: float = 0.01,
-    vla_overrides: dict[str, Any] | None = None,
-    seed: int = 0,
-    init_from: str | Path | None = None,
-    state_noise: float = 0.0,
-) -> Path:
-    """Train the small VLA on LeRobotDatasets (same features and task; e.g. clean and DART demonstrations)
-    and export it as a LeRobot checkpoint; returns its folder. ``init_from``: fine-tune that trained
-    policy (either folder kind; its vocabulary and statistics are kept) instead of a fresh one.
-    ``state_noise``: std of the Gaussian noise added to the robot's joint state (``observation.state``,
-    not the object's ``environment_state``) in every training batch (see ``TrainingCollator``)."""
-    from ..vla.configuration_vla import VLAConfig
-    from ..vla.train_vla import VLADataset, train
-    from .record import load_lerobot_dataset, samples_from_lerobot
-
-    roots = [dataset_roots] if isinstance(dataset_roots, (str, Path)) else list(dataset_roots)
-    datasets = [load_lerobot_dataset(root) for root in roots]
-    dataset = datasets[0]
-    samples = VLADataset([s for d in datasets for s in samples_from_lerobot(d, chunk_size).samples])
-    cameras = tuple(k.rsplit(".", 1)[-1] for k in dataset.meta.camera_keys)
-    state = samples.states()
-    config = VLAConfig(
-        chunk_size=chunk_size,
-        action_dim=samples.actions().shape[-1],
-        state_dim=0 if state is None else state.shape[1],
-        num_images=len(cameras),
-        camera_names=cameras,
-        zero_bin=True,
-        seed=seed,
-    ).replace(**(vla_overrides or {}))
-    noise = pdvla_config(dataset, state_noise=state_noise).state_noise_std()
-    start = None
-    if init_from is not None:
-        from ..bench.vla import load_policy as load_vla
-
-        start = load_vla(init_from)[0]
-    result = train(
-        config, samples, out_dir, steps, lr, batch_size, seed=seed, weight_decay=weight_decay,
-        warmup_steps=min(100, steps // 10), save_every=max(1, steps // 5), policy=start, state_noise=noise,
-    )  # fmt: skip
-    return export_lerobot(result.policy, dataset, Path(out_dir) / "lerobot", state_noise=state_noise)
-
-
-def pdvla_config(dataset: Any, **config: Any) -> Any:
-    """The ``PDVLAConfig`` of a policy for a LeRobotDataset's features and tasks (``config``: its other fields)."""
-    from lerobot.utils.feature_utils import dataset_to_policy_features
-
-    from ..lerobot.configuration_pdvla import PDVLAConfig
-
-    features = dataset_to_policy_features(dataset.meta.features)
-    outputs = {k: f for k, f in features.items() if k == "action"}
-    inputs = {k: f for k, f in features.items() if k != "action"}
-    tasks = [str(t) for t in dataset.meta.tasks.index]
-    return PDVLAConfig(input_features=inputs, output_features=outputs, tasks=tasks, device="cpu", **config)
-
-
-def export_lerobot(vla: Any, dataset: Any, folder: str | Path, **config: Any) -> Path:
-    """A LeRobot ``pdvla`` checkpoint of a trained ``VLAPolicy`` (written to a temp folder, then renamed)."""
-    from ..io import atomic_directory
-    from ..lerobot.modeling_pdvla import PDVLAPolicy
-    from ..lerobot.processor_pdvla import make_pdvla_pre_post_processors
-
-    policy = PDVLAPolicy.from_vla(vla, pdvla_config(dataset, **config))
-    with atomic_directory(folder) as tmp:
-        policy.save_pretrained(tmp)
-        for pipeline in make_pdvla_pre_post_processors(policy.config):
-            pipeline.save_pretrained(tmp)
-    return Path(folder)
 
 
 def export_command(args: argparse.Namespace) -> None:
@@ -217,7 +109,6 @@ def train_command(args: argparse.Namespace) -> None:
 
 def distill_command(args: argparse.Namespace) -> None:
     """Consistency distillation of a trained policy on its own Jacobi trajectories, exported like train."""
-    from ..bench.vla import load_policy as load_vla
     from ..vla.distill_vla import distill
     from .record import lerobot_frames, load_lerobot_dataset
 
@@ -232,7 +123,6 @@ def distill_command(args: argparse.Namespace) -> None:
 
 def train_guess_command(args: argparse.Namespace) -> None:
     """Train a guess head on the frozen policy's own greedy chunks and save it beside the policy."""
-    from ..bench.vla import load_policy as load_vla
     from ..guess_head import KINDS, model_fingerprint
     from ..io import atomic_write_json, atomic_write_text
     from ..vla.train_guess_head import cached_targets, fit_guess_head, kinds_table
@@ -275,14 +165,6 @@ def train_guess_command(args: argparse.Namespace) -> None:
 # --------------------------------------------------------------------------------------------------
 
 
-def load_policy(path: str | Path) -> Any:
-    from ..lerobot.modeling_pdvla import PDVLAPolicy
-
-    if not (Path(path) / "config.json").exists():
-        raise SystemExit(f"{path} is not a pdvla LeRobot checkpoint (no config.json); run `pdvla sim train` first")
-    return PDVLAPolicy.from_pretrained(str(path))
-
-
 def run_eval(
     runs: Sequence[tuple[str, str | Path]],
     seeds: Sequence[int],
@@ -297,7 +179,7 @@ def run_eval(
     records: list[dict[str, Any]] = []
     run_id = time.strftime("%Y-%m-%dT%H:%M:%S")  # settings of one run share it: compare Hz within a run
     for env_name, policy_path in runs:
-        policy = load_policy(policy_path)
+        policy = load_lerobot_policy(policy_path)
         cfg = policy.config
         chosen = settings or default_settings(cfg.action_dim, cfg.chunk_size * cfg.action_dim + 1, cfg.chunk_size)
         found = evaluate(policy, sim_env(env_name).make, env_name, chosen, seeds)
@@ -411,26 +293,6 @@ def demo_command(args: argparse.Namespace) -> None:
     files = ", ".join(str(out / name) for name in ("sim_eval.json", "sim_eval.md", "sim_eval_success_hz.png",
                                                    "sim_eval_speed.png"))  # fmt: skip
     print(f"\nwrote {files}\n\n{DEMO_HEALTHY}")
-
-
-def positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
-def dataset_root(text: str) -> Path:
-    """``--dataset``: a recorded LeRobotDataset folder (or, for ``pdvla bench``, its ``export-arrays`` file),
-    checked before anything heavy is imported."""
-    root = Path(text)
-    if root.suffix == ".npz" and root.is_file():
-        return root
-    if not (root / "meta" / "info.json").exists():
-        raise argparse.ArgumentTypeError(
-            f"{root} holds no LeRobotDataset (no meta/info.json); record one first: pdvla sim record --out {root}"
-        )
-    return root
 
 
 def main(argv: Sequence[str] | None = None) -> None:
