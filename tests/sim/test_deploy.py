@@ -33,7 +33,8 @@ from pdvla_generate.deploy.server import (
     observation_problems,
     server_config,
 )
-from pdvla_generate.deploy.sim_robot import SIM_SPECS, PDVLASimRobot
+from pdvla_generate.deploy.sim_robot import PDVLASimRobot
+from pdvla_generate.deploy.sim_specs import SIM_SPECS
 from pdvla_generate.lerobot.modeling_pdvla import PDVLAPolicy
 from pdvla_generate.policies import checkpoint_path
 from pdvla_generate.vla.modeling_vla import shifted_chunk

@@ -252,7 +252,7 @@ def _read(path: Path, key: str) -> list:
 
 def main(argv: Sequence[str] | None = None) -> None:
     from ..policies import checkpoint_path
-    from .sim_robot import SIM_SPECS
+    from .sim_specs import SIM_SPECS
 
     parser = argparse.ArgumentParser(prog="pdvla deploy bench", description=__doc__.split("\n\n")[0])
     parser.add_argument("--policy", default="so101_pdvla_dagger", help="a shipped checkpoint's name or a folder")

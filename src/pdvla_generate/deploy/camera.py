@@ -23,7 +23,7 @@ __all__ = ["SimCamera"]
 
 def _serve(sim: str, pipe: Any) -> None:
     os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's CPU rasteriser: leave the other core to the policy
-    from .sim_robot import SIM_SPECS
+    from .sim_specs import SIM_SPECS
 
     env = SIM_SPECS[sim]().make_env()
     env.reset(seed=0)

@@ -14,9 +14,9 @@ from pathlib import Path
 
 from lerobot.robots.config import RobotConfig
 
-__all__ = ["PDVLASimRobotConfig", "SIMS"]
+from .sim_specs import SIM_SPECS
 
-SIMS = ("so101", "aloha")
+__all__ = ["PDVLASimRobotConfig"]
 
 
 @RobotConfig.register_subclass("pdvla_sim")
@@ -49,8 +49,8 @@ with a digest of the actions it applied: two runs that drove the robot alike hav
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.sim not in SIMS:
-            raise ValueError(f"--robot.sim={self.sim!r} is not a simulated task here; choose one of {SIMS}")
+        if self.sim not in SIM_SPECS:
+            raise ValueError(f"--robot.sim={self.sim!r} is not a simulated task here; choose one of {tuple(SIM_SPECS)}")
         if self.episode_ticks < 0:
             raise ValueError(f"--robot.episode_ticks must be >= 0 (0 keeps the task's limit), got {self.episode_ticks}")
         if self.episodes < 0:
