@@ -1,7 +1,8 @@
 """Benchmarks, each measuring AR and its alternatives in the same run and reporting ratios.
 
-- ``pdvla bench`` (:mod:`.vla`): the trained VLA on observations replayed from a recorded dataset,
-  AR against Jacobi (each horizon and init), prompt-lookup and assisted generation;
+- ``pdvla bench`` (:mod:`.vla`): the trained VLA on observations replayed from a recorded dataset
+  (:mod:`.replay`), AR against Jacobi (each horizon and init), prompt-lookup and assisted generation,
+  measured by :mod:`.trials` and reported by :mod:`.speed_report`;
 - ``pdvla bench scaling`` (:mod:`.scaling`): the cost of one pass per block size, and a 7B projection;
 - ``pdvla bench batches`` (:mod:`.batches`): AR against Jacobi at batch sizes 1 to 50;
 - ``pdvla bench eval`` (:mod:`.eval_batches`): the closed loop at ``lerobot-eval --eval.batch_size=N``;

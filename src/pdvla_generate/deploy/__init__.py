@@ -1,5 +1,5 @@
-"""Deployment through LeRobot's own tools: the sim robot (``--robot.type=pdvla_sim``, :mod:`.sim_robot`), the
-policy server launcher that serves pdvla and pi0_fast (:mod:`.server`), the robot client with reconnection
-(:mod:`.client`), ``lerobot-rollout`` with a latency probe (:mod:`.rollout`) and the deployment benchmark
-(:mod:`.bench`). The modules need lerobot (``.[sim]``, ``bash scripts/sim_venv.sh``); this package file
-imports none of them, so ``pdvla deploy --help`` works without it."""
+"""Deployment through LeRobot's own tools: the sim robot (``--robot.type=pdvla_sim``, :mod:`.sim_robot`, its
+spec table :mod:`.sim_specs`), the policy server launcher that serves pdvla and pi0_fast (:mod:`.server`), the
+robot client with reconnection (:mod:`.client`), ``lerobot-rollout`` with a latency probe (:mod:`.rollout`) and
+the deployment benchmark (:mod:`.bench`). The modules need lerobot (``.[sim]``, ``bash scripts/sim_venv.sh``);
+this package file imports none of them, so ``pdvla deploy --help`` works without it."""
