@@ -35,7 +35,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..io import atomic_save_figure, atomic_write_json, atomic_write_text
-from ..shipped import display_path
+from ..policies import display_path
 
 __all__ = [
     "DECODERS",
@@ -251,8 +251,8 @@ def _read(path: Path, key: str) -> list:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    from ..shipped import checkpoint_path
-    from .sim_robot import SIM_SPECS
+    from ..policies import checkpoint_path
+    from .sim_specs import SIM_SPECS
 
     parser = argparse.ArgumentParser(prog="pdvla deploy bench", description=__doc__.split("\n\n")[0])
     parser.add_argument("--policy", default="so101_pdvla_dagger", help="a shipped checkpoint's name or a folder")
@@ -288,7 +288,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     blocks = [seeds[i : i + args.block] for i in range(0, len(seeds), args.block)]
     jobs = [(mode, block, decoder) for mode in modes for block in blocks for decoder in DECODERS]
 
-    from ..bench.machine import machine_info
+    from ..machine import machine_info
 
     machine = {**machine_info(), "torch_threads": args.threads}
     settings = {"policy": policy.name, "sim": args.sim, "fps": fps, "seeds": seeds, "block": args.block,
