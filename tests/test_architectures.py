@@ -105,11 +105,16 @@ def build(name: str, sharpness: float = 4.0) -> torch.nn.Module:
         pytest.skip(f"transformers {transformers.__version__} has no {model_class}")
     torch.manual_seed(0)
     model = getattr(transformers, model_class)(getattr(transformers, config_class)(**kwargs)).eval()
+    return pg.enable(sharpen(model, sharpness))
+
+
+def sharpen(model: torch.nn.Module, factor: float = 4.0) -> torch.nn.Module:
+    """Weight matrices scaled up: attention stops being near uniform, so a wrong position or state shows."""
     with torch.no_grad():
         for parameter in model.parameters():
             if parameter.dim() > 1:
-                parameter.mul_(sharpness)
-    return pg.enable(model)
+                parameter.mul_(factor)
+    return model
 
 
 def prompts(model, count: int = 3) -> list[torch.LongTensor]:
@@ -416,10 +421,7 @@ def git_model() -> torch.nn.Module:
                                     intermediate_size=64, vision_config=vision)  # fmt: skip
     torch.manual_seed(0)
     model = transformers.GitForCausalLM(config).eval()
-    with torch.no_grad():
-        for parameter in model.parameters():
-            if parameter.dim() > 1:
-                parameter.mul_(4.0)
+    sharpen(model)
     return pg.enable(model)
 
 
@@ -529,14 +531,16 @@ def test_latent_attention_padded_batch_row_by_row_with_compaction(monkeypatch, n
 # ------------------------------------------------------------------------------------------------
 
 
+AUDIO_LAYER = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
+                   num_key_value_heads=2, head_dim=16)  # fmt: skip
+
+
 def dia() -> torch.nn.Module:
     if not hasattr(transformers, "DiaForConditionalGeneration"):
         pytest.skip(f"transformers {transformers.__version__} has no Dia")
-    layer = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
-                 num_key_value_heads=2, head_dim=16)  # fmt: skip
     config = transformers.DiaConfig(
-        encoder_config=dict(layer, vocab_size=64),
-        decoder_config=dict(layer, cross_num_attention_heads=2, cross_head_dim=16, cross_num_key_value_heads=2,
+        encoder_config=dict(AUDIO_LAYER, vocab_size=64),
+        decoder_config=dict(AUDIO_LAYER, cross_num_attention_heads=2, cross_head_dim=16, cross_num_key_value_heads=2,
                             cross_hidden_size=32, vocab_size=40, num_channels=2),  # fmt: skip
         delay_pattern=[0, 1], pad_token_id=39, eos_token_id=38, bos_token_id=37,
     )  # fmt: skip
@@ -610,13 +614,11 @@ def test_encoder_decoders_return_greedys_output_type(name):
 def csm() -> torch.nn.Module:
     if not hasattr(transformers, "CsmForConditionalGeneration"):
         pytest.skip(f"transformers {transformers.__version__} has no CSM")
-    layer = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
-                 num_key_value_heads=2, head_dim=16)  # fmt: skip
     config = transformers.CsmConfig(
-        **layer, num_codebooks=4, vocab_size=16, text_vocab_size=64, codebook_pad_token_id=15,
+        **AUDIO_LAYER, num_codebooks=4, vocab_size=16, text_vocab_size=64, codebook_pad_token_id=15,
         codebook_eos_token_id=0, pad_token_id=63, bos_token_id=62, eos_token_id=61, audio_token_id=60,
         audio_eos_token_id=59,
-        depth_decoder_config=dict(layer, num_codebooks=4, backbone_hidden_size=32, vocab_size=16),
+        depth_decoder_config=dict(AUDIO_LAYER, num_codebooks=4, backbone_hidden_size=32, vocab_size=16),
     )  # fmt: skip
     torch.manual_seed(0)
     return transformers.CsmForConditionalGeneration(config).eval()
@@ -648,10 +650,7 @@ def flaubert() -> torch.nn.Module:
     config = transformers.FlaubertConfig(vocab_size=96, emb_dim=32, n_layers=2, n_heads=2, causal=False)
     torch.manual_seed(0)
     model = transformers.FlaubertWithLMHeadModel(config).eval()
-    with torch.no_grad():
-        for parameter in model.parameters():
-            if parameter.dim() > 1:
-                parameter.mul_(4.0)
+    sharpen(model)
     return pg.enable(model)
 
 
@@ -682,10 +681,7 @@ def mllama() -> tuple[torch.nn.Module, dict]:
     model = transformers.MllamaForConditionalGeneration(
         transformers.MllamaConfig(vision_config=vision, text_config=text, image_token_index=98)
     ).eval()
-    with torch.no_grad():
-        for parameter in model.parameters():
-            if parameter.dim() > 1:
-                parameter.mul_(4.0)
+    sharpen(model)
     generator = torch.Generator().manual_seed(0)
     ids = torch.randint(3, 90, (1, 7), generator=generator)
     ids[:, 1] = 98
@@ -723,10 +719,7 @@ def fsmt() -> torch.nn.Module:
     )  # fmt: skip
     torch.manual_seed(0)
     model = transformers.FSMTForConditionalGeneration(config).eval()
-    with torch.no_grad():
-        for parameter in model.parameters():
-            if parameter.dim() > 1:
-                parameter.mul_(4.0)
+    sharpen(model)
     return pg.enable(model.double())
 
 
