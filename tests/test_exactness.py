@@ -130,7 +130,7 @@ def test_property_several_tokens_per_pass(seed, batch, max_new, horizon, wrong):
     cells = [[c for c in row if c < max_new] for row in wrong[:batch]]
     ends = first_index(ar.sequences[:, prompt:], EOS_TOKEN_ID)
     expected = expected_commits(cells, max_new, horizon, ends)
-    assume(max(expected) > 1)  # a case that commits one token per pass belongs to the tests above
+    assume(bool(expected) and max(expected) > 1)  # one token per pass (or none) belongs to the tests above
     oracle = NearAnswer(answer_of(ar, prompt, max_new), prompt, cells, m.config.vocab_size)
     jac = m.generate(
         **kwargs, **common, decoding="jacobi", horizon=horizon, init=oracle.init, refine=oracle.refine, per_row=False
