@@ -33,7 +33,7 @@ from .static import (
     static_cache,
     static_failures,
 )
-from .stats import JacobiDecoderOnlyOutput, JacobiStats, output_class, remember
+from .stats import JacobiDecoderOnlyOutput, JacobiEncoderDecoderOutput, JacobiStats, output_class, remember
 from .support import check_support, fall_back, no_cache_message, supported_horizon, window_errors
 from .width import PassCost, WidthPolicy, known_policy, width_policy
 
@@ -405,7 +405,9 @@ def _pad_id(generation_config: Any) -> int | None:
     return None
 
 
-def _as_output(kind: type, out: Output, cache: Any, key: str, stats: JacobiStats) -> JacobiDecoderOnlyOutput:
+def _as_output(
+    kind: type, out: Output, cache: Any, key: str, stats: JacobiStats
+) -> JacobiDecoderOnlyOutput | JacobiEncoderDecoderOutput:
     names = kind.__dataclass_fields__
     cache_field = next((name for name in (key, "past_key_values", "cache") if name in names), None)
     extra = {cache_field: cache} if cache_field else {}

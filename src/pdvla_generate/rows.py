@@ -82,7 +82,7 @@ ROWS_REFUSED_BEFORE = {
 
 
 def per_row_reason(
-    model: Any, model_kwargs: dict, key: str, batch: int, past: int, device: torch.device | str = "cpu"
+    model: Any, model_kwargs: dict, key: str, batch: int, past: int, device: torch.device | str
 ) -> str | None:
     """Why this call cannot decode row by row (None when it can); ``device``: where the inputs are."""
     cache = model_kwargs.get(key)
