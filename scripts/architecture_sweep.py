@@ -58,6 +58,7 @@ SIZES = {
     "moe_intermediate_size": 32, "shared_expert_intermediate_size": 32, "kv_lora_rank": 16, "q_lora_rank": 16,
     "qk_rope_head_dim": 8, "qk_nope_head_dim": 8, "v_head_dim": 16, "ffn_hidden_size": 64,
     "attention_hidden_size": 32, "rotary_dim": 8, "num_encoder_layers": 2,
+    "index_topk": 4,  # sparse attention's top-k (DeepSeek V3.2, V4, A.X-K2): below the sequence, so it selects
 }  # fmt: skip
 _TEXT = dict(vocab_size=96, hidden_size=32, intermediate_size=64, num_attention_heads=2, num_key_value_heads=2,
              pad_token_id=0, bos_token_id=1, eos_token_id=2)  # fmt: skip
@@ -95,6 +96,20 @@ FAMILIES = {
                  layer_types=["sliding_attention", "full_attention", "full_attention"]),
     "lfm2_moe": dict(_TEXT, num_hidden_layers=3, layer_types=["conv", "full_attention", "conv"], num_experts=2,
                      num_experts_per_tok=1, moe_intermediate_size=32, num_dense_layers=1),
+    # transformers' own tester sizes: a sliding window of 8 and a top-k of 2 / 8, below the sequence, so the
+    # compressed and sparse-selected attention of these families engages (a generic shrink leaves it idle)
+    "deepseek_v4": dict(vocab_size=99, hidden_size=64, num_attention_heads=4, num_key_value_heads=1,
+                        num_hidden_layers=2, num_experts_per_tok=2, moe_intermediate_size=64, head_dim=32,
+                        max_position_embeddings=64, partial_rotary_factor=0.25, q_lora_rank=32, o_groups=2,
+                        o_lora_rank=16, n_routed_experts=4, n_shared_experts=1, mlp_layer_types=["moe", "moe"],
+                        layer_types=["heavily_compressed_attention", "compressed_sparse_attention"],
+                        sliding_window=8, hc_mult=2, index_n_heads=2, index_head_dim=16, index_topk=2,
+                        num_nextn_predict_layers=0, pad_token_id=0, bos_token_id=1, eos_token_id=2),
+    "axk2": dict(vocab_size=99, hidden_size=32, intermediate_size=37, num_hidden_layers=2, num_attention_heads=4,
+                 num_key_value_heads=4, n_routed_experts=8, num_experts_per_tok=2, kv_lora_rank=32,
+                 q_lora_rank=16, qk_nope_head_dim=64, qk_rope_head_dim=64, v_head_dim=32, index_n_heads=2,
+                 index_head_dim=64, index_topk=8, gated_norm_rank=4, mlp_layer_types=["dense", "sparse"],
+                 moe_intermediate_size=16, pad_token_id=0, bos_token_id=1, eos_token_id=2),
     "recurrent_gemma": dict(_TEXT, num_hidden_layers=3, block_types=["recurrent", "recurrent", "attention"],
                             lru_width=32, attention_window_size=16, num_key_value_heads=1),
 }  # fmt: skip
@@ -157,6 +172,8 @@ def build(model_type: str, class_name: str, dtype: torch.dtype = torch.float32) 
         config = type(config)(**FAMILIES[model_type])
     else:
         shrink(config)
+    if dtype == torch.float64:
+        config._experts_implementation = "eager"  # MoE classes: the grouped kernels take no float64
     torch.manual_seed(0)
     model = cls(config).eval()
     with torch.no_grad():

@@ -739,3 +739,66 @@ def test_fsmt_decodes_one_token_per_pass_and_differs_without(monkeypatch):
         return
     with pytest.raises(AssertionError):
         assert_same(decode(model, ids), windows)
+
+
+def sparse_attention_model(name: str) -> torch.nn.Module:
+    """DeepSeek V4 (compressed and sparse attention) and A.X-K2 (sparse-gated indexer) with the sizes of
+    transformers' own model tests, whose top-k is below the sequence so the selection engages (float64)."""
+    if name == "deepseek_v4":
+        config = transformers.DeepseekV4Config(
+            vocab_size=99, hidden_size=64, num_attention_heads=4, num_key_value_heads=1, num_hidden_layers=2,
+            num_experts_per_tok=2, moe_intermediate_size=64, max_position_embeddings=64, head_dim=32,
+            partial_rotary_factor=0.25, q_lora_rank=32, o_groups=2, o_lora_rank=16, n_routed_experts=4,
+            n_shared_experts=1, mlp_layer_types=["moe", "moe"], sliding_window=8, hc_mult=2, index_n_heads=2,
+            layer_types=["heavily_compressed_attention", "compressed_sparse_attention"], index_head_dim=16,
+            index_topk=2, num_nextn_predict_layers=0, pad_token_id=0, bos_token_id=1, eos_token_id=None,
+        )  # fmt: skip
+        cls = transformers.DeepseekV4ForCausalLM
+    else:
+        config = transformers.AXK2Config(
+            vocab_size=99, hidden_size=32, intermediate_size=37, num_hidden_layers=2, num_attention_heads=4,
+            num_key_value_heads=4, n_routed_experts=8, num_experts_per_tok=2, kv_lora_rank=32, q_lora_rank=16,
+            qk_nope_head_dim=64, qk_rope_head_dim=64, v_head_dim=32, index_n_heads=2, index_head_dim=64,
+            index_topk=8, gated_norm_rank=4, mlp_layer_types=["dense", "sparse"], moe_intermediate_size=16,
+            pad_token_id=0, bos_token_id=1, eos_token_id=None,
+        )  # fmt: skip
+        cls = transformers.AXK2ForCausalLM
+    config._experts_implementation = "eager"  # the grouped kernels take no float64
+    torch.manual_seed(0)
+    model = cls(config).eval()
+    with torch.no_grad():
+        model.lm_head.weight.mul_(8.0)
+    return pg.enable(model.double())
+
+
+@pytest.mark.parametrize("name", ["deepseek_v4", "axk2"])
+def test_sparse_attention_families_decode_one_token_per_pass_and_differ_without(name, monkeypatch):
+    """Their window forward on a warm cache differs from one-token steps over the same correct tokens (a property
+    of the model, found with transformers' own test sizes): one token per pass with a warning, greedy's tokens
+    and logits; without the fallback (the negative control) the logits of the windows are off."""
+    from pdvla_generate import support
+
+    if not hasattr(transformers, "AXK2ForCausalLM" if name == "axk2" else "DeepseekV4ForCausalLM"):
+        pytest.skip(f"{name} is not in transformers {transformers.__version__}")
+    model = sparse_attention_model(name)
+    ids = torch.randint(3, 99, (1, 7), generator=torch.Generator().manual_seed(0))
+    assert_falls_back(model, ids, "one-token steps", horizon=4)
+    monkeypatch.delitem(support.FALLBACK, name)
+    with pytest.raises(AssertionError):
+        assert_same(decode(model, ids), decode(model, ids, decoding="jacobi", horizon=4))
+
+
+def test_voxtral_realtime_is_refused_with_its_reason():
+    """It encodes a slice of audio per decoding step with encoder state outside the decoder's cache."""
+    if not hasattr(transformers, "VoxtralRealtimeForConditionalGeneration"):
+        pytest.skip(f"VoxtralRealtime is not in transformers {transformers.__version__}")
+    text = dict(vocab_size=96, hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
+                num_key_value_heads=1, head_dim=16)  # fmt: skip
+    audio = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
+                 num_key_value_heads=2, head_dim=16)  # fmt: skip
+    config = transformers.VoxtralRealtimeConfig(text_config=text, audio_config=audio)
+    model = pg.enable(transformers.VoxtralRealtimeForConditionalGeneration(config).eval())
+    ids = torch.randint(3, 90, (1, 4), generator=torch.Generator().manual_seed(0))
+    features = torch.randn(1, config.audio_config.num_mel_bins, 12 * 8, generator=torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="streams its audio"):
+        model.generate(input_ids=ids, input_features=features, max_new_tokens=8, decoding="jacobi")

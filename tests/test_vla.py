@@ -567,3 +567,21 @@ def test_batch_row_by_row_and_auto_equal_ar(trained, constrained: bool) -> None:
         assert stats["per_row"] == options.get("per_row", True), options
         passes[str(options)] = stats["forward_passes"]
     assert passes["{}"] < ar.shape[1] - 1, "the trained policy must commit several tokens in some pass"
+
+
+def test_an_acceptance_rule_reaches_the_fixed_point_loop(random_policy: VLAPolicy) -> None:
+    """The rule is applied on the first decode (under the action grammar) of every pass: a spy that keeps the
+    outputs as they are sees each pass and leaves the chunk AR's; ``acceptance_rule`` builds the real rules."""
+    calls = []
+
+    def spy(guesses: torch.LongTensor, outputs: torch.LongTensor) -> torch.LongTensor:
+        calls.append(guesses.shape)
+        return outputs
+
+    images, text, state = observations(1, random_policy.config)[0]
+    reference, _ = random_policy.predict_action_chunk(images, text, state, decoding="autoregressive", constrained=True)
+    spied, stats = random_policy.predict_action_chunk(images, text, state, acceptance=spy)
+    assert calls and len(calls) <= stats["forward_passes"] and stats["approximate"] and stats["constrained"]
+    np.testing.assert_array_equal(spied, reference)
+    assert random_policy.acceptance_rule() is None and random_policy.acceptance_rule(early_exit=2).changes == 2
+    assert random_policy.acceptance_rule(3).tolerance == 3

@@ -2,11 +2,13 @@
 
 from importlib import resources
 
+from .acceptance import BinTolerance, EarlyExit
 from .api import DECODINGS, JacobiGenerationMixin, disable, enable, install_enable_hint, is_enabled, last_stats
 from .cache import CacheRollbackError
 from .guess_head import GuessHead, GuessHeadConfig, GuessHeadError
 from .guesses import NgramPool, StepExtrapolation, make_initial_guess
 from .jacobi import accepted_length, jacobi_generate
+from .precision import float32_logits
 from .sampling import GumbelNoise, sampling_processors
 from .static import compiled_ar_kwargs
 from .stats import JacobiDecoderOnlyOutput, JacobiEncoderDecoderOutput, JacobiStats
@@ -18,7 +20,9 @@ install_enable_hint()
 
 __all__ = [
     "DECODINGS",
+    "BinTolerance",
     "CacheRollbackError",
+    "EarlyExit",
     "GuessHead",
     "GuessHeadConfig",
     "GuessHeadError",
@@ -36,6 +40,7 @@ __all__ = [
     "custom_generate_path",
     "disable",
     "enable",
+    "float32_logits",
     "is_enabled",
     "jacobi_generate",
     "last_stats",

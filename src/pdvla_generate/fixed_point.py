@@ -24,6 +24,7 @@ import torch
 from transformers.generation.logits_process import LogitsProcessorList
 from transformers.generation.stopping_criteria import EosTokenCriteria, MaxLengthCriteria, StoppingCriteriaList
 
+from .acceptance import Acceptance
 from .guesses import InitialGuess, Refiner
 from .stats import JacobiStats, count_fixed
 
@@ -253,6 +254,7 @@ def solve_blocks(
     logits_processor: LogitsProcessorList,
     stats: JacobiStats,
     refine: Refiner | None = None,
+    acceptance: Acceptance | None = None,
 ) -> None:
     """Decode until ``out`` stops or is full, block after block of at most ``horizon`` tokens.
 
@@ -261,6 +263,7 @@ def solve_blocks(
     agreed prefix through ``out.emit`` (so stopping criteria act token by token, as in AR) and
     tells ``model`` to keep only the committed positions. ``refine`` may rewrite the guesses for
     the open positions between passes (``guesses.Refiner``); without it they are the model's outputs.
+    ``acceptance`` (opt-in, approximate; see ``acceptance.py``) may keep fed guesses that differ from the outputs.
     """
     done = not bool(out.unfinished.any())
     while not done and out.remaining > 0:
@@ -278,6 +281,8 @@ def solve_blocks(
             stats.tokens_fed += raw.shape[0] * r
             scores = process_window(logits_processor, window_ids, raw, base)
             new = out.mask_finished(scores.argmax(-1))
+            if acceptance is not None and r > 1:
+                new = torch.cat([acceptance(block[:, : r - 1], new[:, : r - 1]), new[:, r - 1 :]], dim=1)
             accept = torch.where(out.unfinished, accepted_length(block[:, : r - 1], new[:, : r - 1]), r)
             changed = new != block
             last_change[:, solved:] = torch.where(changed, passes, last_change[:, solved:])

@@ -68,6 +68,11 @@ REFUSED = {
         "post-processes generate's output into segments and timestamps, which a Jacobi result does not carry; "
         "its long-form decoding is not greedy decoding of one block"
     ),
+    "voxtral_realtime": (
+        "streams its audio through its encoder while it decodes: each step encodes the next slice of audio with "
+        "the encoder's own cache and convolution padding cache, state outside the decoder's cache that a window "
+        "of guesses would advance and that cannot be taken back"
+    ),
     "higgs_audio_v2": (
         "feeds and emits frames of audio codebooks under a delay pattern (input_ids [batch, tokens, codebooks]), "
         "which a window of single-token guesses cannot stand for"
@@ -99,6 +104,18 @@ FALLBACK = {
     ),
     "prophetnet": (
         "its cached forward accepts one decoder token at a time (it asserts that a window on a warm cache has length 1)"
+    ),
+    "deepseek_v4": (
+        "its compressed attention layers (compressed_sparse_attention, heavily_compressed_attention) give a "
+        "multi-token window on a warm cache other logits than one-token steps over the same correct tokens "
+        "(0.15 apart in float64 with transformers' own test configuration, 5.27.1), so only one-token passes "
+        "reproduce greedy decoding"
+    ),
+    "axk2": (
+        "its sparse-gated indexer picks each query's top-k keys differently for a multi-token window on a warm "
+        "cache than for one-token steps over the same correct tokens (logits 0.3-0.5 apart in float64 with "
+        "transformers' own test configuration, 5.27.1; greedy tokens differ), so only one-token passes reproduce "
+        "greedy decoding"
     ),
     "idefics": (
         "its gated cross-attention to the image is not recomputed consistently for a multi-token window on a warm "

@@ -10,4 +10,4 @@ from pdvla_generate.lerobot.pi0_fast_tiny import tiny_architecture_of
 
 if __name__ == "__main__":
     with tiny_architecture_of(Path(sys.argv[1])):
-        main(sys.argv[2:])
+        main([f"--checkpoint_dir={Path(sys.argv[1]).parent}", *sys.argv[2:]])

@@ -134,3 +134,22 @@ def test_export_arrays_replays_the_same_observations(so101_dataset: Path, tmp_pa
     np.savez(tmp_path / "bad.npz", images=data["images"][:2])
     with pytest.raises(SystemExit, match="lacks .*episode_index"):
         replay_observations(tmp_path / "bad.npz", 5, [], [], 1, 1, 5)
+
+
+def test_bench_precision_checks_each_chunk_against_its_reference(tmp_path: Path) -> None:
+    """``pdvla bench precision`` on one SO-101 episode of the shipped policy: float32 Jacobi re-decoded by float32
+    AR on every observation it queried flips no chunk (the exactness promise, in closed loop); bf16 AR is checked
+    against float32 AR on the same observations; the records, table and plot are written."""
+    args = ["bench", "precision", "--env", "so101", "--episodes", "1", "--arms", "fp32-jacobi,bf16-ar-f32head",
+            "--out", str(tmp_path)]  # fmt: skip
+    main(args)
+    report = json.loads((tmp_path / "precision_so101.json").read_text())
+    arms = {a["arm"]: a for a in report["arms"]}
+    assert report["complete"] and set(arms) == {"fp32-jacobi", "bf16-ar-f32head"}
+    exact, bf16 = arms["fp32-jacobi"], arms["bf16-ar-f32head"]
+    assert exact["reference"] == "fp32-ar" and bf16["reference"] == "fp32-ar" and bf16["float32_logits"]
+    assert exact["compared_chunks"] == exact["chunks"] > 0 and exact["flipped_chunks"] == 0
+    assert bf16["compared_chunks"] == bf16["chunks"] > 0 and 0 <= bf16["flipped_chunks"] <= bf16["compared_chunks"]
+    assert exact["forward_passes_per_chunk"] < 20 and bf16["forward_passes_per_chunk"] == 20
+    assert "flip rate" in (tmp_path / "precision_so101.md").read_text()
+    assert (tmp_path / "precision_so101.png").stat().st_size > 0

@@ -431,6 +431,82 @@ def test_malformed_observation_gets_a_clear_error_and_the_server_keeps_serving(t
         assert server.process.poll() is None
 
 
+class _RunsACommand:
+    """A real malicious payload: unpickling it runs ``touch <marker>`` (pickle calls ``os.system``)."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+class _StorageThatRunsACommand(_RunsACommand):
+    """A tensor storage as torch pickles one (``torch.storage._load_from_bytes``), whose bytes are the payload
+    above: torch's own loader reads them with ``weights_only=False``, a second full unpickler."""
+
+    def __reduce__(self):
+        return torch.storage._load_from_bytes, (pickle.dumps(_RunsACommand(self.marker)),)
+
+
+def test_allow_list_unpickler_reads_what_the_pair_sends_and_runs_nothing_else(tmp_path):
+    from lerobot.async_inference.helpers import TimedAction
+
+    from pdvla_generate.deploy.payloads import RefusedPayload, safe_loads
+
+    features = {"observation.state": {"dtype": "float32", "shape": (2,), "names": ["a.pos", "b.pos"]}}
+    spec = RemotePolicyConfig("pdvla", str(POLICY), features, actions_per_chunk=5)
+    observation = TimedObservation(1.5, 3, {"front": np.zeros((4, 4, 3), np.uint8), "a.pos": np.float32(0.5),
+                                            "task": "pick"}, must_go=True)  # fmt: skip
+    chunk = [TimedAction(1.5, 3 + i, torch.randn(6)) for i in range(5)]
+    assert safe_loads(pickle.dumps(spec)) == spec
+    back = safe_loads(pickle.dumps(observation))
+    assert back.get_timestep() == 3
+    assert np.array_equal(back.get_observation()["front"], observation.get_observation()["front"])
+    assert all(torch.equal(a.get_action(), b.get_action()) for a, b in zip(safe_loads(pickle.dumps(chunk)), chunk))
+
+    marker = tmp_path / "owned"
+    for payload in (_RunsACommand(marker), TimedAction(0.0, 0, _StorageThatRunsACommand(marker))):
+        with pytest.raises(pickle.UnpicklingError):
+            safe_loads(pickle.dumps(payload))
+        assert not marker.exists()
+    with pytest.raises(RefusedPayload, match="system"):
+        safe_loads(pickle.dumps(_RunsACommand(marker)))
+    pickle.loads(pickle.dumps(_RunsACommand(marker)))  # nosec: the negative control, the payload is real
+    assert marker.exists()
+
+
+def test_server_refuses_payloads_that_run_code_and_checkpoints_outside_its_folders(tmp_path):
+    """A spec and an observation that would run a command, and a spec naming a checkpoint outside the folders the
+    server was started with: each refused with a logged reason, nothing run, and the next good client is served."""
+    import shutil
+
+    marker = tmp_path / "owned"
+    outside = tmp_path / "elsewhere"
+    shutil.copytree(POLICY, outside)
+    features = {"observation.state": {"dtype": "float32", "shape": (27,), "names": [f"s{i}" for i in range(27)]}}
+    server = Server(tmp_path / "server.log", "AR")
+    with server, grpc.insecure_channel(f"127.0.0.1:{server.port}") as channel:
+        stub = services_pb2_grpc.AsyncInferenceStub(channel)
+        stub.Ready(services_pb2.Empty(), timeout=30)
+        specs = [RemotePolicyConfig("pdvla", path, features, actions_per_chunk=5)
+                 for path in (str(outside), f"{POLICY}/../../..")]  # fmt: skip
+        for bad in [pickle.dumps(_RunsACommand(marker)), *map(pickle.dumps, specs)]:
+            with pytest.raises(grpc.RpcError) as refused:
+                stub.SendPolicyInstructions(services_pb2.PolicySetup(data=bad), timeout=60)
+            assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        with pytest.raises(grpc.RpcError) as refused:
+            _send(stub, pickle.dumps(_RunsACommand(marker)))
+        assert "refused" in refused.value.details()
+        good = RemotePolicyConfig("pdvla", str(POLICY), features, actions_per_chunk=5)
+        stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(good)), timeout=120)
+        assert server.process.poll() is None
+    log = server.text()
+    assert not marker.exists()
+    assert "refused a payload naming posix.system" in log and "outside the directories this server loads" in log
+    assert "serving PDVLAPolicy with autoregressive decoding" in log
+
+
 def test_observation_problems_names_each_fault():
     features = {"observation.state": {"dtype": "float32", "shape": (2,), "names": ["a.pos", "b.pos"]},
                 "observation.images.top": {"dtype": "image", "shape": (4, 4, 3), "names": None}}  # fmt: skip

@@ -17,6 +17,7 @@ from lerobot.envs.utils import env_to_policy_features
 from lerobot.policies.factory import get_policy_class
 from lerobot.utils.import_utils import register_third_party_plugins
 
+import pdvla_generate as pg
 from pdvla_generate.lerobot import PDVLAConfig, SO101PDVLAEnv
 from pdvla_generate.lerobot.modeling_pdvla import PDVLAPolicy
 from pdvla_generate.sim.evaluate import Setting, configure, evaluate, summarize
@@ -40,7 +41,8 @@ def test_plugin_registers_through_lerobots_discovery():
     ("kwargs", "message"),
     [({"decoding": "beam"}, "decoding must be one of"), ({"init": "zeros"}, "init must be one of"),
      ({"n_action_steps": 6}, "n_action_steps <= chunk_size"), ({"horizon": 0}, "horizon must be >= 1"),
-     ({"state_noise": -0.1}, "state_noise is a standard deviation")],
+     ({"state_noise": -0.1}, "state_noise is a standard deviation"), ({"bin_tolerance": -1}, "bin_tolerance"),
+     ({"early_exit": 0}, "early_exit"), ({"bin_tolerance": 2, "early_exit": 3}, "choose one approximate rule")],
 )  # fmt: skip
 def test_bad_config_is_a_clear_error(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -191,6 +193,36 @@ def test_closed_loop_jacobi_gives_ar_actions_on_every_seed(so101_checkpoint):
     for r in records:  # Hz and tokens/s are the delivered actions and tokens over the policy's compute
         assert r["hz"] == pytest.approx(r["episodes"] * r["avg_episode_length"] / r["compute_time_s"])
         assert r["tokens_per_s"] == pytest.approx(r["chunks"] * 21 / r["compute_time_s"])
+
+
+def test_closed_loop_approximate_settings_are_labelled_and_k0_is_exact(so101_checkpoint):
+    """bin_tolerance / early_exit reach the decoder through LeRobot's select_action: k=0 gives AR's actions,
+    the approximate rows are labelled and kept apart from the exactness check."""
+    policy = PDVLAPolicy.from_pretrained(str(so101_checkpoint))
+    settings = [Setting("autoregressive", chunk_size=5), Setting("jacobi", 21, "warm_start", 5),
+                Setting("jacobi", 21, "warm_start", 5, bin_tolerance=0),
+                Setting("jacobi", 21, "warm_start", 5, bin_tolerance=4),
+                Setting("jacobi", 21, "warm_start", 5, early_exit=3)]  # fmt: skip
+    records = evaluate(policy, lambda: make_so101_env(32, max_steps=12), "so101", settings, [0, 1], progress=False)
+    labels = [r["setting"] for r in records]
+    assert labels[3:] == ["Jacobi h21 warm_start k4 c5", "Jacobi h21 warm_start exit<3 c5"]
+    assert [r["approximate"] for r in records] == [False, False, False, True, True]
+    assert records[2]["same_actions_as_ar"] is True and records[1]["same_actions_as_ar"] is True
+    assert isinstance(policy.vla.acceptance_rule(4), pg.BinTolerance)
+    assert policy.vla.acceptance_rule(4).bins.ge(0).sum() == 256
+
+
+def test_early_exit_keeps_chunks_well_formed_through_the_exact_grammar_redecode():
+    """Early exit keeps guesses as they stand, an end token in the wrong place among them; the grammar's re-decode
+    of such a chunk is exact (the rule is dropped there), so the chunk comes back well formed. Seed 0 of the shipped
+    policy raised 'constrained decoding still produced malformed chunks' before."""
+    from pdvla_generate.policies import checkpoint_path
+    from pdvla_generate.sim.tasks import sim_env
+
+    policy = PDVLAPolicy.from_pretrained(str(checkpoint_path("so101_pdvla_dagger")))
+    settings = [Setting("jacobi", 21, "warm_start", 5, "ngram", early_exit=3)]
+    (record,) = evaluate(policy, sim_env("so101").make, "so101", settings, [0], progress=False)
+    assert record["episodes"] == 1 and record["approximate"]
 
 
 def test_closed_loop_compiled_settings_give_ar_actions(so101_checkpoint):

@@ -118,7 +118,8 @@ def run_sync(run: Deployment) -> list[float]:
 def run_async(run: Deployment) -> list[float]:
     """The policy server and robot client over 127.0.0.1; the latencies (s) the client saw."""
     port = free_port()
-    command = _python("pdvla_generate.deploy.server", f"--port={port}", f"--fps={run.fps}", *run.decoder_args())
+    command = _python("pdvla_generate.deploy.server", f"--port={port}", f"--fps={run.fps}", *run.decoder_args(),
+                      f"--checkpoint_dir={Path(run.policy).parent}")
     with open(run.record_dir / "server.log", "w") as server_log:
         server = subprocess.Popen(command, stdout=server_log, stderr=subprocess.STDOUT, env=run.env,
                                   cwd=run.record_dir)  # LeRobot's own logs/ go beside the run's records

@@ -6,7 +6,8 @@ once restarted, has no policy loaded. Here the action thread notices the failure
 queue run dry (the robot then holds still: a stall, on the sim robot) and re-sends its policy
 instructions once the server answers again, for up to ``reconnect_timeout_s``; past that it stops the
 robot and exits with an error. Each received chunk's latency (the observation's capture to the chunk's
-arrival, both on this machine's clock) goes to ``record_dir/client.json``, rewritten atomically.
+arrival, both on this machine's clock) goes to ``record_dir/client.json``, rewritten atomically. Action
+chunks are unpickled by the allow-list of :mod:`.payloads`, so a server cannot run code on the robot's side.
 
 Usage: ``pdvla deploy client --robot.type=pdvla_sim --policy_type=pdvla --pretrained_name_or_path=...``
 (every ``RobotClientConfig`` argument, plus ``--record_dir`` and ``--reconnect_timeout_s``).
@@ -15,7 +16,7 @@ Usage: ``pdvla deploy client --robot.type=pdvla_sim --policy_type=pdvla --pretra
 from __future__ import annotations
 
 import logging
-import pickle  # nosec: chunks come from the server this client chose
+import pickle  # nosec: only to send this client's own policy spec
 import sys
 import threading
 import time
@@ -28,6 +29,7 @@ from lerobot.async_inference.configs import RobotClientConfig
 from lerobot.async_inference.robot_client import RobotClient
 
 from ..io import atomic_write_json
+from .payloads import safe_loads
 
 __all__ = ["PDVLAClientConfig", "RecordingClient", "main"]
 
@@ -111,7 +113,11 @@ class RecordingClient(RobotClient):
             if not chunk.data:
                 continue  # the server had no new observation in its queue timeout
             arrived = time.time()
-            timed_actions = pickle.loads(chunk.data)  # nosec
+            try:
+                timed_actions = safe_loads(chunk.data)
+            except pickle.UnpicklingError as error:  # a chunk naming anything but tensors and TimedActions
+                self.logger.error(f"refused an action chunk from the server: {error}; the robot holds still")
+                continue
             if not timed_actions:
                 continue
             self.action_chunk_size = max(self.action_chunk_size, len(timed_actions))

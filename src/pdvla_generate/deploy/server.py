@@ -6,8 +6,11 @@ launcher imports the installed plugins (which register ``pdvla`` and, with ``$PD
 on for pi0_fast), adds the two types to that list, and starts LeRobot's own server: same gRPC service,
 same arguments. Three differences:
 
-* it binds to 127.0.0.1 unless ``--host`` says otherwise. The server unpickles whatever a client sends,
-  and unpickling runs code, so it must not listen beyond the machine unless the network is trusted;
+* what a client sends is unpickled by an allow-list unpickler (:mod:`.payloads`): a pickle naming anything
+  but the types of a policy spec or an observation is refused, logged, and nothing it names runs. A policy
+  spec may name only a checkpoint folder inside the directories given by ``--checkpoint_dir`` (repeatable;
+  default: the shipped checkpoints). It still binds to 127.0.0.1 unless ``--host`` says otherwise: the gRPC
+  channel is neither encrypted nor authenticated, so anyone who reaches the port can drive the robot;
 * a warm-starting pdvla policy learns how many actions of its last chunk the robot ran (the
   observations' timesteps say), since the client asks for a chunk before its queue runs dry;
 * an observation that does not fit the features the client announced (a missing value, a wrong image
@@ -22,17 +25,22 @@ clients ask for, which otherwise decodes as its checkpoint's ``config.json`` say
 from __future__ import annotations
 
 import logging
-import pickle  # nosec: the payloads come from LeRobot's client, over loopback by default
+import pickle  # nosec: only its exception types; payloads go through payloads.safe_loads
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .payloads import RefusedPayload, checkpoint_problem, safe_loads, safe_pickle_module
+
 __all__ = [
+    "CHECKPOINT_DIR_OPTION",
     "DECODER_OPTIONS",
     "DEFAULT_HOST",
     "EXTRA_POLICIES",
+    "checkpoint_dirs",
     "decoder_overrides",
     "decoding_of",
     "main",
@@ -44,7 +52,7 @@ __all__ = [
 EXTRA_POLICIES = ("pdvla", "pi0_fast")
 DEFAULT_HOST = "127.0.0.1"
 DECODER_OPTIONS = ("decoding", "horizon", "horizon_auto", "per_row", "init", "refine", "compile", "seed",
-                   "on_malformed")  # fmt: skip
+                   "on_malformed", "float32_logits", "bin_tolerance", "early_exit")  # fmt: skip
 
 
 def decoder_overrides(argv: Sequence[str]) -> tuple[dict[str, Any], list[str]]:
@@ -62,6 +70,24 @@ def decoder_overrides(argv: Sequence[str]) -> tuple[dict[str, Any], list[str]]:
                              f"a name of {list(DECODER_OPTIONS)} (or PDVLA_PI0_FAST=jacobi for pi0_fast)")
         overrides[key] = _value(text)
     return overrides, rest
+
+
+CHECKPOINT_DIR_OPTION = "--checkpoint_dir="
+
+
+def checkpoint_dirs(argv: Sequence[str]) -> tuple[list[Path], list[str]]:
+    """Split ``--checkpoint_dir=DIR`` (repeatable) from the other arguments: the folders whose checkpoints a
+    client may ask for. Without any, the shipped checkpoints only."""
+    dirs = [Path(a[len(CHECKPOINT_DIR_OPTION) :]) for a in argv if a.startswith(CHECKPOINT_DIR_OPTION)]
+    rest = [a for a in argv if not a.startswith(CHECKPOINT_DIR_OPTION)]
+    if not dirs:
+        from ..policies import checkpoint_path
+
+        dirs = [checkpoint_path("so101_pdvla_dagger").parent]
+    missing = [str(d) for d in dirs if not d.is_dir()]
+    if missing:
+        raise SystemExit(f"pdvla deploy serve: --checkpoint_dir {missing} is not a folder")
+    return dirs, rest
 
 
 def _value(text: str) -> Any:
@@ -114,23 +140,30 @@ def decoding_of(policy: Any) -> str:
     return "its own"
 
 
-def _server_class(overrides: dict[str, Any]) -> type:
+def _server_class(overrides: dict[str, Any], allowed: Sequence[Path] = ()) -> type:
+    from lerobot.async_inference import policy_server
     from lerobot.async_inference.policy_server import PolicyServer
 
+    policy_server.pickle = safe_pickle_module()  # LeRobot's own loads of specs and observations: the allow-list
+
     class CheckedPolicyServer(PolicyServer):
-        """LeRobot's server with observations checked against the client's announced features."""
+        """LeRobot's server with payloads unpickled by the allow-list, checkpoints confined to the allowed
+        folders and observations checked against the client's announced features."""
 
         decoder = overrides
+        checkpoint_dirs = list(allowed)
+
+        def _refuse(self, context: Any, message: str) -> None:
+            import grpc
+
+            self.logger.error(message)
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, message)
 
         def SendObservations(self, request_iterator: Any, context: Any) -> Any:  # noqa: N802 (gRPC's name)
             try:
                 return super().SendObservations(request_iterator, context)
             except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, TypeError, ValueError) as error:
-                message = f"refused an observation that is not a pickled TimedObservation: {error!r}"
-                self.logger.error(message)
-                import grpc
-
-                context.abort(grpc.StatusCode.INVALID_ARGUMENT, message)
+                self._refuse(context, f"refused an observation that is not a pickled TimedObservation: {error}")
 
         def _enqueue_observation(self, obs: Any) -> bool:
             raw = obs.get_observation() if hasattr(obs, "get_observation") else obs
@@ -176,8 +209,26 @@ def _server_class(overrides: dict[str, Any]) -> type:
             self._previous_chunk_step = step
             return super()._predict_action_chunk(observation_t)
 
+        def _check_spec(self, data: bytes, context: Any) -> None:
+            """Refuse a spec that does not unpickle by the allow-list or names a checkpoint outside the folders."""
+            from lerobot.async_inference.helpers import RemotePolicyConfig
+
+            try:
+                spec = safe_loads(data)
+            except (RefusedPayload, pickle.UnpicklingError, EOFError, AttributeError, ImportError, TypeError,
+                    ValueError) as error:  # fmt: skip
+                return self._refuse(context, f"refused policy instructions from {context.peer()}: {error}")
+            if not isinstance(spec, RemotePolicyConfig):
+                return self._refuse(context, f"refused policy instructions: a {type(spec).__name__}, not a "
+                                             "RemotePolicyConfig")  # fmt: skip
+            problem = checkpoint_problem(spec.pretrained_name_or_path, self.checkpoint_dirs)
+            if problem is not None:
+                return self._refuse(context, f"{problem} (client {context.peer()})")
+            return None
+
         def SendPolicyInstructions(self, request: Any, context: Any) -> Any:  # noqa: N802 (gRPC's name)
             self._previous_chunk_step = None  # a new policy: no chunk of it ran yet
+            self._check_spec(request.data, context)
             reply = super().SendPolicyInstructions(request, context)
             if getattr(self, "policy", None) is not None and self.decoder:
                 self._override_decoder(context)
@@ -219,15 +270,17 @@ def serve(argv: Sequence[str]) -> None:
     from lerobot.transport import services_pb2_grpc
 
     overrides, argv = decoder_overrides(argv)
+    allowed, argv = checkpoint_dirs(argv)
     config = server_config(argv)
     allow_policies()
-    policy_server = _server_class(overrides)(config)
+    policy_server = _server_class(overrides, allowed)(config)
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
     services_pb2_grpc.add_AsyncInferenceServicer_to_server(policy_server, server)
     if not server.add_insecure_port(f"{config.host}:{config.port}"):
         raise OSError(f"cannot bind {config.host}:{config.port}; is another server on that port?")
     server.start()
-    policy_server.logger.info(f"PolicyServer (pdvla launcher) on {config.host}:{config.port}")
+    policy_server.logger.info(f"PolicyServer (pdvla launcher) on {config.host}:{config.port}; checkpoints from "
+                              f"{', '.join(str(d) for d in allowed)}")
     try:
         server.wait_for_termination()
     except KeyboardInterrupt:

@@ -44,6 +44,12 @@ class PDVLAConfig(PreTrainedConfig):
     open tokens between Jacobi passes from it (``guesses.NgramPool``); "none" keeps Jacobi's own.
     compile: decode on a static cache with a compiled forward: Jacobi's fixed-shape passes
     (``pdvla_generate.static``), or transformers' compiled static-cache recipe for "autoregressive".
+    float32_logits: compute the LM head in float32 for every decoding (``precision.float32_logits``): a
+    bfloat16 policy then rounds fewer logits to ties, so Jacobi leaves AR's chunk less often.
+    bin_tolerance / early_exit: opt-in approximate Jacobi (``acceptance``), no longer AR's actions: a
+    guessed action token is accepted within ``bin_tolerance`` bins of the model's choice (Spec-VLA's
+    relaxed acceptance), or a block ends at the first pass that changes fewer than ``early_exit`` of its
+    tokens (CEED-VLA's early exit). 0 / None (the defaults) decode exactly.
     temporal_ensemble_coeff: when set, the policy decodes a chunk every step and executes the
     exponentially weighted mean of every chunk's prediction for that step (LeRobot's ACT ensembler).
     on_malformed: what a chunk that breaks the action grammar does; the fallback rows are logged.
@@ -63,6 +69,9 @@ class PDVLAConfig(PreTrainedConfig):
     init: str = "random"
     refine: str = "none"
     compile: bool = False  # fixed-shape passes on a static cache, one compiled forward (AR: transformers' recipe)
+    float32_logits: bool = False  # the LM head in float32 for both decoders (bf16 models: fewer ties, fewer flips)
+    bin_tolerance: int = 0  # APPROXIMATE when > 0: accept a guessed action token within this many bins
+    early_exit: int | None = None  # APPROXIMATE when set: end a block once a pass changes fewer tokens than this
     temporal_ensemble_coeff: float | None = None  # ACT's temporal ensembling (needs n_action_steps=1)
     state_noise: float = 0.0
     on_malformed: str = "constrained"  # re-decode a malformed chunk under the action grammar ("raise": error)
@@ -118,6 +127,12 @@ class PDVLAConfig(PreTrainedConfig):
             raise ValueError(f"horizon must be >= 1 or None, got {self.horizon}")
         if self.horizon_auto and self.horizon is not None:
             raise ValueError(f"horizon_auto picks the window itself: drop horizon={self.horizon} or horizon_auto")
+        if isinstance(self.bin_tolerance, bool) or not isinstance(self.bin_tolerance, int) or self.bin_tolerance < 0:
+            raise ValueError(f"bin_tolerance must be an integer >= 0 (0: exact), got {self.bin_tolerance!r}")
+        if self.early_exit is not None and (not isinstance(self.early_exit, int) or self.early_exit < 1):
+            raise ValueError(f"early_exit must be None (exact) or an integer >= 1, got {self.early_exit!r}")
+        if self.bin_tolerance and self.early_exit is not None:
+            raise ValueError("choose one approximate rule: bin_tolerance or early_exit, not both")
         if self.state_noise < 0:
             raise ValueError(f"state_noise is a standard deviation and must be >= 0, got {self.state_noise}")
 

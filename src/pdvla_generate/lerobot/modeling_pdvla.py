@@ -24,6 +24,7 @@ from torch import Tensor
 from ..actions import ActionNormalizer
 from ..guess_head import GuessHead, GuessHeadError
 from ..guesses import NgramPool
+from ..precision import float32_logits
 from ..vla.modeling_vla import HEAD_INITS, VLAPolicy, shifted_chunk
 from ..vla.train_vla import TrainingCollator, VLASample, action_loss
 from .configuration_pdvla import PDVLAConfig
@@ -207,6 +208,7 @@ class PDVLAPolicy(PreTrainedPolicy):
         """Action chunks ``[B, chunk_size, action_dim]`` in the dataset's units (``inference_delay`` is
         accepted for RTC and does not change them)."""
         samples = self._samples(batch)
+        float32_logits(self.model, self.config.float32_logits)
         init = "random" if self.config.init.startswith("warm_start") else self.config.init
         warm_start = self._warm_start() if prev_chunk_left_over is None else self._left_over(prev_chunk_left_over)
         pool = self._refiner()
@@ -223,6 +225,7 @@ class PDVLAPolicy(PreTrainedPolicy):
             on_malformed=self.config.on_malformed,
             refine=pool,
             compile=self.config.compile,
+            acceptance=self.vla.acceptance_rule(self.config.bin_tolerance, self.config.early_exit),
         )
         if pool is not None:
             for row in stats["token_ids"]:

@@ -188,7 +188,8 @@ def run_eval(
     kept = json.loads(previous.read_text())["runs"] if append and previous.exists() else []
     write_results([*kept, *records], out)
     print(markdown_table(records))
-    broken = [f"{r['env']} {r['setting']}" for r in records if r["same_actions_as_ar"] is False]
+    broken = [f"{r['env']} {r['setting']}" for r in records
+              if r["same_actions_as_ar"] is False and not r.get("approximate")]  # fmt: skip
     if broken:
         raise SystemExit(f"Jacobi actions differ from AR for {broken}")
     return records

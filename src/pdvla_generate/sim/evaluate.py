@@ -52,6 +52,13 @@ class Setting:
     refine: str = "none"
     temporal_ensemble: float | None = None  # ACT's coefficient; executes one ensembled action per call
     compiled: bool = False  # static cache + compiled forward (Jacobi's fixed-shape path; AR: transformers')
+    bin_tolerance: int = 0  # approximate Jacobi: accept guessed action tokens within this many bins
+    early_exit: int | None = None  # approximate Jacobi: end a block when a pass changes fewer tokens
+
+    @property
+    def approximate(self) -> bool:
+        """Jacobi with a relaxed acceptance rule: its actions are not AR's by design."""
+        return self.decoding == "jacobi" and (self.bin_tolerance > 0 or self.early_exit is not None)
 
     def __post_init__(self) -> None:
         from ..lerobot.configuration_pdvla import DECODINGS, INITS, REFINERS
@@ -73,7 +80,9 @@ class Setting:
         if self.decoding == "autoregressive":
             return f"AR{chunk}"
         refine = "" if self.refine == "none" else f"+{self.refine}"
-        return f"Jacobi h{self.horizon or 'l'} {self.init}{refine}{chunk}"
+        rule = f" k{self.bin_tolerance}" if self.bin_tolerance else ""
+        rule += "" if self.early_exit is None else f" exit<{self.early_exit}"
+        return f"Jacobi h{self.horizon or 'l'} {self.init}{refine}{rule}{chunk}"
 
 
 def default_settings(action_dim: int, n_tokens: int, chunk_size: int) -> list[Setting]:
@@ -107,14 +116,16 @@ def configure(policy: Any, setting: Setting) -> Setting:
     cfg.refine = setting.refine
     cfg.temporal_ensemble_coeff = setting.temporal_ensemble
     cfg.compile = setting.compiled
+    cfg.bin_tolerance, cfg.early_exit = setting.bin_tolerance, setting.early_exit
     policy.reset()
     policy.forget()
     horizon = (setting.horizon or n_tokens) if jacobi else None
     init = setting.init if jacobi else "random"
     refine = setting.refine if jacobi else "none"
     return Setting(
-        setting.decoding, horizon, init, cfg.n_action_steps, refine, setting.temporal_ensemble, setting.compiled
-    )
+        setting.decoding, horizon, init, cfg.n_action_steps, refine, setting.temporal_ensemble, setting.compiled,
+        setting.bin_tolerance, setting.early_exit,
+    )  # fmt: skip
 
 
 def policy_batch(obs: dict[str, Any], task: str) -> dict[str, Any]:
@@ -125,14 +136,22 @@ def policy_batch(obs: dict[str, Any], task: str) -> dict[str, Any]:
     return batch
 
 
-def rollout(policy: Any, env: Any, seed: int) -> EpisodeResult:
-    """One episode. The camera is rendered only for the observations the policy will read."""
+def rollout(
+    policy: Any, env: Any, seed: int, on_query: Callable[[dict[str, Any]], None] | None = None
+) -> EpisodeResult:
+    """One episode. The camera is rendered only for the observations the policy will read.
+
+    ``on_query(batch)`` runs after each step at which the policy decoded a chunk, with the batch it read
+    (e.g. to decode the same observation with another decoder)."""
     policy.reset()
     obs, _ = env.reset(seed=seed)
     actions, success, done = [], False, False
     while not done:
+        batch, query = policy_batch(obs, env.task), policy.queue_empty
         with torch.no_grad():
-            action = policy.select_action(policy_batch(obs, env.task))[0].cpu().numpy()
+            action = policy.select_action(batch)[0].cpu().numpy()
+        if on_query is not None and query:
+            on_query(batch)
         actions.append(action)
         obs, _, terminated, truncated, info = env.step(action, render=policy.queue_empty)
         success = success or bool(info["is_success"])
@@ -169,6 +188,9 @@ def summarize(
         "refine": setting.refine,
         "temporal_ensemble": setting.temporal_ensemble,
         "compiled": setting.compiled,
+        "bin_tolerance": setting.bin_tolerance,
+        "early_exit": setting.early_exit,
+        "approximate": setting.approximate,
         "chunk_size": setting.chunk_size,
         "episodes": len(results),
         "seeds": [r.seed for r in results],
@@ -251,6 +273,7 @@ def markdown_table(records: Sequence[dict[str, Any]]) -> str:
     rows = [head, "|" + "---|" * len(columns)]
     for r in records:
         same = "" if r["same_actions_as_ar"] is None else ("yes" if r["same_actions_as_ar"] else "**no**")
+        same = "no (approximate)" if r.get("approximate") and same == "**no**" else same
         rows.append(
             f"| {r['env']} | {policy_name(r)} | {r['setting']} | {r['episodes']} | {r['success_rate']:.2f} | "
             f"{r['avg_episode_length']:.1f} | {r['hz']:.1f} | {r['tokens_per_s']:.0f} | "

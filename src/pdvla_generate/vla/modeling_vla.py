@@ -28,6 +28,7 @@ from packaging.version import Version
 from transformers import GenerationConfig, LlavaForConditionalGeneration, PreTrainedTokenizerFast
 from transformers.generation.logits_process import LogitsProcessor, LogitsProcessorList
 
+from ..acceptance import Acceptance, BinTolerance, EarlyExit
 from ..actions import ActionNormalizer, ActionTokenizer
 from ..api import DECODINGS, enable
 from ..chunking import ChunkFormat, check_format, parse_chunks
@@ -472,6 +473,7 @@ class VLAPolicy:
         refine: Any = None,
         compile: bool = False,
         per_row: bool = True,
+        acceptance: Any = None,
     ) -> tuple[torch.LongTensor, dict[str, Any]]:
         """Generated ids ``[B, <= m * D + 1]`` for a processor batch, with decoding counters and timings.
 
@@ -500,6 +502,8 @@ class VLAPolicy:
                 options["refine"] = refine
             options["compile"] = compile
             options["per_row"] = per_row
+            if acceptance is not None:
+                options["acceptance"] = acceptance
         elif compile:
             options.update(compiled_ar_kwargs(device))
         with torch.no_grad(), _ForwardClock(self.model, once=True) as clock:
@@ -520,6 +524,19 @@ class VLAPolicy:
         }
         return new, stats
 
+    def acceptance_rule(self, bin_tolerance: int = 0, early_exit: int | None = None) -> Acceptance | None:
+        """The opt-in approximate rule for these settings (None: exact decoding): action tokens accepted within
+        ``bin_tolerance`` bins of the model's choice (``BinTolerance``), or blocks ended at the first pass that
+        changes fewer than ``early_exit`` tokens (``EarlyExit``). One at a time."""
+        if bin_tolerance and early_exit is not None:
+            raise ValueError("choose one approximate rule: bin_tolerance or early_exit, not both")
+        if early_exit is not None:
+            return EarlyExit(early_exit)
+        if bin_tolerance:
+            vocab = int(self.model.get_output_embeddings().weight.shape[0])
+            return BinTolerance(self.action_tokenizer.action_token_ids, bin_tolerance, vocab)
+        return None
+
     def predict_action_chunks(
         self,
         images: Sequence[Images],
@@ -536,6 +553,7 @@ class VLAPolicy:
         refine: Any = None,
         compile: bool = False,
         per_row: bool = True,
+        acceptance: Any = None,
     ) -> tuple[NDArray[np.float64], dict[str, Any]]:
         """Action chunks ``[B, m, D]`` (raw units) for a batch of observations, and decoding stats.
 
@@ -553,6 +571,7 @@ class VLAPolicy:
         compile: the compiled static-cache path (Jacobi: ``static``; AR: transformers' own recipe).
         per_row: in a batch, each row commits its own accepted prefix (``rows``); False commits what
         every row agrees on. horizon="auto" picks each pass's window from the measured pass cost.
+        acceptance: an approximate rule (:meth:`relaxed_acceptance`); None decodes exactly.
 
         stats: forward passes after the prefill, iterations per block, fixed tokens, token ids, and the
         seconds spent preprocessing, in the prefill, decoding and detokenising; ``tokens_per_s`` counts
@@ -565,9 +584,12 @@ class VLAPolicy:
         prepared = time.perf_counter()
         spec = self._init_spec(init, warm_start, len(images))
         options = {"horizon": horizon, "init": spec, "seed": seed, "refine": refine, "compile": compile}
-        options["per_row"] = per_row
+        options["per_row"], options["acceptance"] = per_row, acceptance
         decode = self._decoder(batch, decoding=decoding, **options)
-        ids, stats = decode(list(range(len(images))), constrained)
+        # an approximate rule decodes under the action grammar from the start: a relaxed token can push the
+        # policy off its grammar (17-24% of SO-101's chunks in the pilot), and each such chunk costs a re-decode
+        ids, stats = decode(list(range(len(images))), constrained or acceptance is not None)
+        stats["approximate"] = acceptance is not None
         detokenize_start = time.perf_counter()
         actions, valid, _ = self.decode_tokens(ids.cpu().numpy())
         stats["fallback_rows"] = []
@@ -581,18 +603,23 @@ class VLAPolicy:
         stats["tokens_per_s"] = stats["batch_size"] * stats["new_tokens"] / max(timed, 1e-12)
         return actions, stats
 
-    def _decoder(self, batch: dict[str, torch.Tensor], **options: Any) -> Callable[[list[int], bool], Any]:
-        """``decode(rows, constrained)``: generate for a subset of the batch's rows."""
+    def _decoder(self, batch: dict[str, torch.Tensor], **options: Any) -> Callable[..., Any]:
+        """``decode(rows, constrained, redecode=False)``: generate for a subset of the batch's rows (``redecode``:
+        the exact re-decode of malformed rows, without an approximate rule)."""
         per_row = {k: v for k, v in batch.items() if k != "pixel_values"}
         pixels = batch["pixel_values"].view(
             len(batch["input_ids"]), self.config.num_images, *batch["pixel_values"].shape[1:]
         )
 
-        def decode(rows: list[int], constrained: bool) -> tuple[torch.LongTensor, dict[str, Any]]:
+        def decode(rows: list[int], constrained: bool, redecode: bool = False) -> tuple[torch.LongTensor, dict]:
             sub = {k: v[rows] for k, v in per_row.items()}
             sub["pixel_values"] = pixels[rows].flatten(0, 1)
             init = _select(options["init"], rows) if len(rows) < len(batch["input_ids"]) else options["init"]
-            ids, stats = self.generate_tokens(sub, **{**options, "init": init}, constrained=constrained)
+            # the grammar's re-decode is exact: an approximate rule may keep guesses the grammar masks off
+            acceptance = None if redecode else options.get("acceptance")
+            ids, stats = self.generate_tokens(
+                sub, **{**options, "init": init, "acceptance": acceptance}, constrained=constrained
+            )
             stats["token_ids"] = ids.cpu().numpy()
             return ids, stats
 
@@ -604,13 +631,13 @@ class VLAPolicy:
         actions: NDArray[np.float64],
         valid: NDArray[np.bool_],
         stats: dict[str, Any],
-        decode: Callable[[list[int], bool], Any],
+        decode: Callable[..., Any],
         on_malformed: str,
     ) -> tuple[NDArray[np.float64], dict[str, Any]]:
-        if on_malformed == "raise" or stats["constrained"]:
+        if on_malformed == "raise" or (stats["constrained"] and not stats["approximate"]):  # the grammar failed
             parse_chunks(ids.cpu().numpy(), self.action_tokenizer, self.chunk_format, pad_token_id=self.ids.pad)
         rows = [int(r) for r in np.flatnonzero(~valid)]
-        _, retry = decode(rows, True)
+        _, retry = decode(rows, True, redecode=True)
         fixed, fixed_valid, errors = self.decode_tokens(retry["token_ids"])
         if not fixed_valid.all():  # pragma: no cover - the grammar makes this impossible
             raise RuntimeError(f"constrained decoding still produced malformed chunks: {errors}")
