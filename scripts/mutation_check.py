@@ -45,6 +45,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 ENGINE = "src/pdvla_generate/"
 MULTITOKEN = "tests/test_multitoken.py"
 ROWS = "tests/test_rows.py"
+STATIC_ROWS = "tests/test_static_rows.py"
 ARCHITECTURES = "tests/test_architectures.py"
 SEVERAL = f"{MULTITOKEN}::test_several_tokens_per_pass_equal_greedy"
 PADDED = f"{MULTITOKEN}::test_batch_rows_ending_inside_one_pass_are_padded"
@@ -362,9 +363,9 @@ MUTANTS: tuple[Mutant, ...] = (
         "rows-leave-before-converged",
         "a row leaves the batch before its final block converged",
         "rows.py",
-        "_Block.step",
-        "leaving = (self.ended | ((open_ == 0) & self.final)) & self.held",
-        "leaving = (self.ended | (open_ <= 1)) & self.held",
+        "_Block._leaving",
+        "return (self.ended | ((open_ == 0) & self.final)) & self.held",
+        "return (self.ended | (open_ <= 1)) & self.held",
         (f"{ROWS}::test_each_row_needs_only_its_own_passes", f"{ROWS}::test_rows_ending_at_their_eos_leave_the_batch"),
     ),
     # --- the compiled path (static.py): write offsets and widths
@@ -373,8 +374,8 @@ MUTANTS: tuple[Mutant, ...] = (
         "fixed-width passes write at position ids one too high",
         "static.py",
         "StaticBlocks.run",
-        '"position_ids": self.offsets[self.fed] + past,',
-        '"position_ids": self.offsets[self.fed] + past + 1,',
+        "positions = self.offsets[self.fed] + past",
+        "positions = self.offsets[self.fed] + past + 1",
         ("tests/test_compiled.py::test_compiled_multi_token_passes",),
     ),
     Mutant(
@@ -394,6 +395,34 @@ MUTANTS: tuple[Mutant, ...] = (
         "pads = prompt - self.mask[:, :prompt].sum(-1)",
         "pads = pads",
         ("tests/test_compiled.py::test_compiled_path_equals_greedy_with_left_padding",),
+    ),
+    # --- per-row progress on the compiled path (static_rows.py)
+    Mutant(
+        "static-rows-holes-visible",
+        "on the compiled path a row's first rejected slot stays visible to attention",
+        "static_rows.py",
+        "StaticRows.keep",
+        "(self.steps[written][:, :longest] < kept[:, None]).long()",
+        "(self.steps[written][:, :longest] <= kept[:, None]).long()",
+        (f"{ROWS}::test_each_row_needs_only_its_own_passes",),
+    ),
+    Mutant(
+        "static-rows-positions-count-holes",
+        "on the compiled path row positions advance by the longest accepted run, not each row's own",
+        "static_rows.py",
+        "StaticRows.keep",
+        "self.next_position += kept",
+        "self.next_position += longest",
+        (f"{ROWS}::test_each_row_needs_only_its_own_passes",),
+    ),
+    Mutant(
+        "static-rows-compaction-keys-only",
+        "compacting a full static cache moves the keys and leaves the values where they were",
+        "static_rows.py",
+        "StaticRows.compact",
+        "for states in (layer.keys, layer.values):",
+        "for states in (layer.keys,):",
+        (f"{STATIC_ROWS}::test_a_full_cache_is_compacted_in_place",),
     ),
     # --- horizon="auto"
     Mutant(
@@ -435,6 +464,25 @@ MUTANTS: tuple[Mutant, ...] = (
             f"{ARCHITECTURES}::test_fallback_family_decodes_one_token_per_pass_with_a_warning",
             f"{ARCHITECTURES}::test_xlm_falls_back_to_one_token_per_pass",
         ),
+    ),
+    # --- approximate acceptance: the bounds it promises
+    Mutant(
+        "bin-tolerance-one-bin-wider",
+        "relaxed acceptance accepts guesses one bin further than its tolerance",
+        "acceptance.py",
+        "BinTolerance.__call__",
+        "((guessed - chosen).abs() <= self.tolerance)",
+        "((guessed - chosen).abs() <= self.tolerance + 1)",
+        ("tests/test_acceptance.py::test_every_committed_token_is_within_k_bins_of_the_models_choice",),
+    ),
+    Mutant(
+        "early-exit-at-its-threshold",
+        "early exit ends a block when a pass changes as many tokens as its threshold, not fewer",
+        "acceptance.py",
+        "EarlyExit.__call__",
+        "(guesses != outputs).sum(-1, keepdim=True) < self.changes",
+        "(guesses != outputs).sum(-1, keepdim=True) <= self.changes",
+        ("tests/test_acceptance.py::test_early_exit_leaves_fewer_than_its_threshold_tokens_off_greedy_per_block",),
     ),
     # --- LeRobot's pi0_fast adapter (the LeRobot venv)
     Mutant(

@@ -45,13 +45,14 @@ def fresh_dynamo():
 @pytest.mark.parametrize("arch", COMPILABLE)
 @pytest.mark.parametrize("horizon", [6, 30])
 def test_compiled_path_equals_greedy_with_left_padding(arch, horizon):
-    """Random guesses, a left-padded batch of 2, blocks shorter and as long as the output."""
+    """Random guesses, a left-padded batch of 2, blocks shorter and as long as the output, row by row and jointly."""
     m = model(arch)
     for seed in (0, 1):
         kwargs = inputs(m, seed=seed, batch_size=2, padding=True)
         ar = m.generate(**kwargs, max_new_tokens=30, **TOKENS)
-        jac = jacobi(m, kwargs, 30, horizon, compile=TRACED)
-        assert same(ar, jac), f"{arch} seed {seed}"
+        for per_row in (True, False):
+            jac = jacobi(m, kwargs, 30, horizon, compile=TRACED, per_row=per_row)
+            assert same(ar, jac) and jac.jacobi.per_row == per_row, f"{arch} seed {seed} per_row={per_row}"
 
 
 @pytest.mark.parametrize("arch", ["llama", "llava"])
@@ -70,7 +71,8 @@ def test_compiled_multi_token_passes(arch, horizon):
 
 
 def test_compiled_batch_rows_ending_inside_one_pass():
-    """Three rows, EOS at different steps of one multi-token pass (one row never): padded as in AR."""
+    """Three rows, EOS at different steps of one multi-token pass (one row never): padded as in AR (the joint
+    loop; ``test_static_rows`` has the per-row one)."""
     m = model("llama")
     kwargs = inputs(m, seed=27, batch_size=3, prompt_len=9, padding=True)
     free = free_run(m, kwargs, 30)
@@ -84,7 +86,7 @@ def test_compiled_batch_rows_ending_inside_one_pass():
     ar = m.generate(**kwargs, max_new_tokens=30, **TOKENS, eos_token_id=eos)
     wrong = [(3,), (25,), (3, 26)]
     oracle = NearAnswer(answer_of(ar, 9, 30), 9, wrong, m.config.vocab_size)
-    jac = jacobi(m, kwargs, 30, 30, compile=TRACED, eos_token_id=eos, **oracle.options())
+    jac = jacobi(m, kwargs, 30, 30, compile=TRACED, per_row=False, eos_token_id=eos, **oracle.options())
     assert same(ar, jac)
     assert jac.jacobi.accepted_per_iteration == expected_commits(wrong, 30, 30, ends)
 
@@ -172,13 +174,13 @@ def test_stale_cache_entries_change_the_output(monkeypatch):
     m = model("llama")
     kwargs = inputs(m, seed=3, batch_size=2, padding=True)
     ar = m.generate(**kwargs, max_new_tokens=10, **TOKENS)
-    assert same(ar, jacobi(m, kwargs, 10, 6, compile=TRACED))
+    assert same(ar, jacobi(m, kwargs, 10, 6, compile=TRACED, per_row=False))
 
     def keep_rejected(self, past, fed, kept):
         self.cache = rollback(self.cache, past + self.fed, past + fed)
 
     monkeypatch.setattr(StaticBlocks, "keep", keep_rejected)
-    assert not same(ar, jacobi(m, kwargs, 10, 6, compile=TRACED))
+    assert not same(ar, jacobi(m, kwargs, 10, 6, compile=TRACED, per_row=False))
 
 
 def test_wrong_positions_change_the_output(monkeypatch):
@@ -193,7 +195,7 @@ def test_wrong_positions_change_the_output(monkeypatch):
         self.offsets = {w: torch.arange(w)[None, :].expand_as(o) for w, o in self.offsets.items()}
 
     monkeypatch.setattr(StaticBlocks, "__init__", unpadded)
-    assert not same(ar, jacobi(m, kwargs, 30, 6, compile=TRACED))
+    assert not same(ar, jacobi(m, kwargs, 30, 6, compile=TRACED, per_row=False))
 
 
 @pytest.mark.parametrize(

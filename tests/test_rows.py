@@ -50,20 +50,37 @@ def _blocks(commits: list[int], max_new: int, horizon: int) -> list[int]:
     return out
 
 
-def near_answer(m, kwargs, max_new: int, horizon, wrong, **options):
+# the eager per-row path (``rows.RowForward``) and the compiled one (``static_rows.StaticRows``, traced with
+# torch.compile's "eager" backend: Dynamo's graphs and guards without inductor's build)
+PATHS = {"eager": {}, "compiled": {"compile": {"backend": "eager"}}}
+
+
+def near_answer(m, kwargs, max_new: int, horizon, wrong, jacobi_options=None, **options):
+    """AR (``options``), then Jacobi from the near-answer guesses (``options`` and ``jacobi_options``); the
+    Jacobi run's keywords, to run it again."""
     prompt = kwargs["input_ids"].shape[1]
     ar = m.generate(**kwargs, max_new_tokens=max_new, **TOKENS, **options)
     oracle = NearAnswer(answer_of(ar, prompt, max_new), prompt, wrong, m.config.get_text_config().vocab_size)
     run = dict(max_new_tokens=max_new, **TOKENS, **options, decoding="jacobi", horizon=horizon, **oracle.options())
+    run.update(jacobi_options or {})
     return ar, m.generate(**kwargs, **run), run
 
 
+@pytest.fixture
+def path(request):
+    """A per-row path; the compiled one starts and ends with Dynamo's caches empty."""
+    torch._dynamo.reset()
+    yield PATHS[request.param]
+    torch._dynamo.reset()
+
+
+@pytest.mark.parametrize("path", list(PATHS), indirect=True)
 @pytest.mark.parametrize("arch", ["llama", "gpt2", "qwen2", "llava", "gemma"])
 @pytest.mark.parametrize("horizon", [30, 8])
-def test_each_row_needs_only_its_own_passes(arch, horizon):
+def test_each_row_needs_only_its_own_passes(arch, horizon, path):
     m = model(arch)
     kwargs = inputs(m, seed=11, batch_size=3, prompt_len=9, padding=True)
-    ar, jac, run = near_answer(m, kwargs, 30, horizon, WRONG)
+    ar, jac, run = near_answer(m, kwargs, 30, horizon, WRONG, path)
     assert same(ar, jac)
     assert jac.jacobi.per_row and jac.jacobi.joint_reason is None
     ends = first_index(ar.sequences[:, kwargs["input_ids"].shape[1] :], EOS_TOKEN_ID)
@@ -75,11 +92,12 @@ def test_each_row_needs_only_its_own_passes(arch, horizon):
     assert jac.jacobi.tokens_fed < joint.jacobi.tokens_fed, "converged rows must leave the forward"
 
 
+@pytest.mark.parametrize("path", list(PATHS), indirect=True)
 @pytest.mark.parametrize("arch", ["llama", "qwen2"])
-def test_rows_ending_at_their_eos_leave_the_batch(arch):
+def test_rows_ending_at_their_eos_leave_the_batch(arch, path):
     m, kwargs, eos, ends = _batch_with_staggered_eos(arch)
     wrong = [(3,), (25,), (3, 26)]
-    ar, jac, _ = near_answer(m, kwargs, 30, 30, wrong, eos_token_id=eos)
+    ar, jac, _ = near_answer(m, kwargs, 30, 30, wrong, path, eos_token_id=eos)
     assert same(ar, jac) and jac.jacobi.per_row
     assert jac.jacobi.forward_passes == row_by_row_passes(wrong, 30, 30, ends)
 
@@ -92,15 +110,15 @@ def test_holes_are_masked_and_skipped_by_the_positions(monkeypatch):
     assert same(ar, jac)
     keep = RowForward.keep
 
-    def positions_count_holes(self, accepted, fed):
-        keep(self, accepted, fed)
+    def positions_count_holes(self, accepted, fed, longest=None):
+        keep(self, accepted, fed, longest)
         self.next_position = self.next_position - accepted + int(accepted.max())
 
     monkeypatch.setattr(RowForward, "keep", positions_count_holes)
     assert not same(ar, m.generate(**kwargs, **run))
 
-    def holes_visible(self, accepted, fed):
-        keep(self, accepted, fed)
+    def holes_visible(self, accepted, fed, longest=None):
+        keep(self, accepted, fed, longest)
         self.mask[:, -int(accepted.max()) :] = 1
 
     monkeypatch.setattr(RowForward, "keep", holes_visible)

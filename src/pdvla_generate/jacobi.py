@@ -17,11 +17,12 @@ import torch
 from transformers.generation.logits_process import LogitsProcessorList
 from transformers.generation.stopping_criteria import StoppingCriteriaList
 
+from .acceptance import Acceptance, check_acceptance
 from .cache import cache_length, mark_cross_attention, prepare_for_rollback, rollback
 from .compat import cache_key, extend_kwargs, output_cache, prefill, window_inputs
 from .fixed_point import Output, accepted_length, emit_first, solve_blocks
 from .guesses import InitialGuess, InitSpec, PrefillGuess, Refiner, make_initial_guess, prefill_hidden
-from .rows import RowForward, per_row_reason, solve_rows
+from .rows import RowForward, per_row_reason, row_family_reason, solve_rows
 from .sampling import add_sampling_noise
 from .static import (
     CompileSpec,
@@ -29,10 +30,13 @@ from .static import (
     check_filled,
     check_static,
     compile_options,
+    compiled_ar_config,
     compiled_forward,
+    pass_widths,
     static_cache,
     static_failures,
 )
+from .static_rows import StaticRows
 from .stats import JacobiDecoderOnlyOutput, JacobiEncoderDecoderOutput, JacobiStats, output_class, remember
 from .support import check_support, fall_back, no_cache_message, supported_horizon, window_errors
 from .width import PassCost, WidthPolicy, known_policy, width_policy
@@ -101,7 +105,8 @@ def check_refine(refine: Any) -> None:
 
 @dataclass
 class JacobiOptions:
-    """The keywords Jacobi decoding adds to generate (see :func:`jacobi_generate`); none changes the output."""
+    """The keywords Jacobi decoding adds to generate (see :func:`jacobi_generate`); only ``acceptance`` (opt-in,
+    approximate) changes the output."""
 
     horizon: int | None = None
     init: InitSpec = "random"
@@ -111,6 +116,7 @@ class JacobiOptions:
     refine: Refiner | None = None
     compile: CompileSpec = False
     per_row: bool = True
+    acceptance: Acceptance | None = None
 
     def __post_init__(self) -> None:
         check_refine(self.refine)
@@ -176,6 +182,7 @@ def jacobi_generate(
     refine: Refiner | None = None,
     compile: CompileSpec = False,
     per_row: bool = True,
+    acceptance: Acceptance | None = None,
     **model_kwargs: Any,
 ) -> JacobiDecoderOnlyOutput | torch.LongTensor:
     """Greedy decoding by Jacobi iteration; pass as ``model.generate(..., custom_generate=jacobi_generate)``.
@@ -193,11 +200,14 @@ def jacobi_generate(
     batch, each row commits its own accepted prefix and leaves the forward once done (``rows``;
     False: the batch commits what every row agrees on). horizon="auto": one block, and each pass
     feeds the width of least expected seconds per committed token (``width``), down to one token.
+    acceptance: opt-in and approximate, no longer greedy decoding: ``acceptance.BinTolerance`` (a guessed
+    action token within k bins of the model's) or ``acceptance.EarlyExit``; None (the default) is exact.
     """
     start = time.perf_counter()
     generation_config = generation_config if generation_config is not None else model.generation_config
     check_generation_config(generation_config)
     check_refine(refine)
+    check_acceptance(acceptance, bool(generation_config.do_sample))
     family_reason = check_support(model)  # raises for a refused family
     logits_processor = logits_processor if logits_processor is not None else LogitsProcessorList()
     logits_processor = add_sampling_noise(logits_processor, generation_config, input_ids.shape[1], seed)
@@ -210,8 +220,15 @@ def jacobi_generate(
     auto = horizon == AUTO
     horizon = check_horizon(horizon, out.remaining)
     stats = JacobiStats(horizon=horizon)
-    known = _one_token_policy(model, input_ids, horizon) if auto and not generation_config.do_sample else None
-    if known is not None and compile is False:
+    compiled = compile_options(compile, input_ids.device)
+    known = None
+    if auto and not generation_config.do_sample:
+        known = _one_token_policy(model, input_ids, horizon, compiled is not None)
+    if known is not None:
+        if compiled is not None:  # transformers' own compiled AR: its static cache, its compiled forward
+            check_static(model, model_kwargs, family_reason)
+            model_kwargs[key] = static_cache(model, input_ids.shape[0], out.max_length)
+            generation_config = compiled_ar_config(generation_config, compiled, input_ids.device)
         result = greedy_loop(
             model, input_ids, logits_processor, stopping_criteria, generation_config, model_kwargs, stats
         )
@@ -219,7 +236,6 @@ def jacobi_generate(
         return result
     stats.horizon = supported_horizon(model, horizon, stats, family_reason)
 
-    compiled = compile_options(compile, input_ids.device)
     if compiled is not None:
         check_static(model, model_kwargs, family_reason)
         model_kwargs[key] = static_cache(model, input_ids.shape[0], out.max_length + stats.horizon)
@@ -236,27 +252,27 @@ def jacobi_generate(
         del outputs
         stats.prefill_time_s = time.perf_counter() - start
 
-        options = JacobiOptions(horizon, init, init_token_ids, seed, generator, refine, compile, per_row)
-        blocks: _ForwardBlocks | StaticBlocks | RowForward
+        options = JacobiOptions(horizon, init, init_token_ids, seed, generator, refine, compile, per_row, acceptance)
+        stats.joint_reason = joint_reason(model, model_kwargs, key, out, past, options, stats, auto, compiled)
+        stats.per_row = stats.joint_reason is None
+        blocks: _ForwardBlocks | StaticBlocks | RowForward | StaticRows
+        passes: _ForwardBlocks | StaticBlocks
         if compiled is None:
-            stats.joint_reason = joint_reason(model, model_kwargs, key, out, past, options, stats, auto)
-            stats.per_row = stats.joint_reason is None
-            blocks = (
-                RowForward(model, key, model_kwargs, past, input_ids.device)
-                if stats.per_row
-                else _ForwardBlocks(model, key, model_kwargs)
-            )
+            passes = _ForwardBlocks(model, key, model_kwargs)
+            blocks = RowForward(model, key, model_kwargs, past, input_ids.device) if stats.per_row else passes
         else:
             check_filled(model, past, input_ids.shape[1])
             forward = compiled_forward(model, compiled)
             mask = model_kwargs.get("attention_mask")
-            blocks = StaticBlocks(model, forward, key, model_kwargs[key], stats.horizon, input_ids, mask)
-            blocks.warm_up(out.ids, past)
+            widths = (*pass_widths(stats.horizon), 1) if auto else None  # 1: compiled AR's own step
+            passes = StaticBlocks(model, forward, key, model_kwargs[key], stats.horizon, input_ids, mask, widths)
+            passes.warm_up(out.ids, past)
+            blocks = StaticRows(passes, past) if stats.per_row else passes
         cache = blocks.cache
-        width = auto_width(model, blocks, stats.horizon) if auto and stats.per_row else None
+        width = auto_width(model, blocks, stats.horizon, compiled is not None) if auto and stats.per_row else None
         one_token = width is not None and width.best(len(blocks.rows), min(stats.horizon, out.remaining)) == 1
-        if one_token:  # cheapest here: the plain one-token loop, which costs what AR's costs
-            blocks, width, stats.horizon, stats.per_row = _ForwardBlocks(model, key, model_kwargs), None, 1, False
+        if one_token:  # cheapest here: one token per pass, which costs what (compiled) AR's step costs
+            blocks, width, stats.horizon, stats.per_row = passes, None, 1, False
             stats.joint_reason = 'horizon="auto" chose one token per pass'
         decode_blocks(
             out, blocks, options, stats, vocab_size, generation_config, logits_processor, past, cache, width,
@@ -284,33 +300,46 @@ def joint_reason(
     options: JacobiOptions,
     stats: JacobiStats,
     auto: bool,
+    compiled: Any = None,
 ) -> str | None:
-    """Why the batch commits jointly rather than row by row (None: row by row; see ``rows``)."""
+    """Why the batch commits jointly rather than row by row (None: row by row; see ``rows``, and
+    ``static_rows`` for the compiled path, whose static cache ``check_static`` has vetted already)."""
     if not options.per_row:
         return "per_row=False"
     if stats.horizon == 1:
         return "one token per pass"
     if not out.vectorised:
         return "scores, logits or stopping criteria other than length and EOS are returned or checked token by token"
-    reason = per_row_reason(model, model_kwargs, key, out.ids.shape[0], past, out.ids.device)
+    batch = out.ids.shape[0]
+    if compiled is not None:
+        reason = row_family_reason(model, batch)
+    else:
+        reason = per_row_reason(model, model_kwargs, key, batch, past, out.ids.device)
     return None if reason == "one row" and auto else reason
 
 
-def _width_key(model: Any, rows: int, device: torch.device) -> tuple:
+def _width_key(model: Any, rows: int, device: torch.device, compiled: bool) -> tuple:
     """The pass-cost table's key; the inputs' device (``model.device`` is ``meta`` when offloaded)."""
-    return rows, str(device), str(next(model.parameters()).dtype)
+    return rows, str(device), str(next(model.parameters()).dtype), "compiled" if compiled else "eager"
 
 
-def auto_width(model: Any, blocks: RowForward, horizon: int) -> WidthPolicy:
+def _auto_widths(horizon: int, compiled: bool) -> list[int] | None:
+    """The widths ``"auto"`` chooses among: any on the eager path, the fixed ones (and 1) on the compiled one."""
+    return sorted({*pass_widths(horizon), 1}) if compiled else None
+
+
+def auto_width(model: Any, blocks: RowForward | StaticRows, horizon: int, compiled: bool) -> WidthPolicy:
     """``horizon="auto"``'s policy, its pass cost measured on this cache the first time this batch size is seen."""
     rows = len(blocks.rows)
     measure = lambda widths: PassCost.measure(blocks.run_and_forget, rows, widths)  # noqa: E731
-    return width_policy(model, _width_key(model, rows, blocks.mask.device), horizon, measure)
+    key = _width_key(model, rows, blocks.mask.device, compiled)
+    return width_policy(model, key, horizon, measure, _auto_widths(horizon, compiled))
 
 
-def _one_token_policy(model: Any, input_ids: torch.LongTensor, horizon: int) -> WidthPolicy | None:
+def _one_token_policy(model: Any, input_ids: torch.LongTensor, horizon: int, compiled: bool) -> WidthPolicy | None:
     """``horizon="auto"``'s policy when it already knows that one token per pass is best for this batch size."""
-    policy = known_policy(model, _width_key(model, input_ids.shape[0], input_ids.device), horizon)
+    key = _width_key(model, input_ids.shape[0], input_ids.device, compiled)
+    policy = known_policy(model, key, horizon, _auto_widths(horizon, compiled))
     return policy if policy is not None and policy.best(input_ids.shape[0], max(1, horizon - 1)) == 1 else None
 
 
@@ -323,7 +352,8 @@ def greedy_loop(
     model_kwargs: dict,
     stats: JacobiStats,
 ) -> JacobiDecoderOnlyOutput | torch.LongTensor:
-    """transformers' own greedy loop, for a call where one token per pass is cheapest (it costs what AR costs)."""
+    """transformers' own greedy loop, for a call where one token per pass is cheapest (it costs what AR costs;
+    given a static cache and a ``compile_config``, what its compiled AR costs)."""
     start = time.perf_counter()
     processors = logits_processor if logits_processor is not None else LogitsProcessorList()
     criteria = stopping_criteria if stopping_criteria is not None else StoppingCriteriaList()
@@ -333,7 +363,8 @@ def greedy_loop(
     stats.horizon, stats.new_tokens, stats.forward_passes = 1, new, max(0, new - 1)
     stats.widths = [1] * stats.forward_passes
     stats.tokens_fed = input_ids.shape[0] * stats.forward_passes
-    stats.joint_reason = 'horizon="auto" chose one token per pass: transformers\' own greedy loop'
+    compiled = " compiled static-cache" if getattr(generation_config, "compile_config", None) is not None else ""
+    stats.joint_reason = f'horizon="auto" chose one token per pass: transformers\'{compiled} greedy loop'
     stats.wall_time_s = time.perf_counter() - start
     remember(model, stats)
     if isinstance(result, torch.Tensor):
@@ -364,10 +395,11 @@ def decode_blocks(
     if cache is not None:
         horizon = rollback_horizon(cache, past + out.remaining + horizon + 1, horizon, stats)
     common = {"horizon": horizon, "guess": guess, "logits_processor": logits_processor, "stats": stats}
-    if isinstance(blocks, RowForward):
-        solve_rows(out, blocks, **common, refine=options.refine, width=width)
+    common["refine"], common["acceptance"] = options.refine, options.acceptance
+    if isinstance(blocks, RowForward | StaticRows):
+        solve_rows(out, blocks, **common, width=width)
     else:
-        solve_blocks(out, blocks, past=past, **common, refine=options.refine)
+        solve_blocks(out, blocks, past=past, **common)
 
 
 def rollback_horizon(cache: Any, max_length: int, horizon: int, stats: JacobiStats) -> int:

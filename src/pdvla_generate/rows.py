@@ -18,13 +18,14 @@ sliding windows or recurrent state; :func:`per_row_reason` says why a model deco
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Protocol
 
 import torch
 import transformers
 from packaging.version import Version
 from transformers.generation.logits_process import LogitsProcessorList
 
+from .acceptance import Acceptance
 from .cache import cache_length, holds_recurrent_state, is_cross_attention, is_sliding, rollback
 from .compat import forward_takes, multimodal_rope, window_inputs
 from .fixed_point import Output, accepted_length, process_window
@@ -33,7 +34,15 @@ from .stats import JacobiStats, count_fixed
 from .support import window_errors
 from .width import WidthPolicy
 
-__all__ = ["ROWS_REFUSED", "ROWS_REFUSED_BEFORE", "RowForward", "per_row_reason", "solve_rows"]
+__all__ = [
+    "ROWS_REFUSED",
+    "ROWS_REFUSED_BEFORE",
+    "RowForward",
+    "RowModel",
+    "per_row_reason",
+    "row_family_reason",
+    "solve_rows",
+]
 
 RELEASE = Version(transformers.__version__)
 
@@ -81,12 +90,8 @@ ROWS_REFUSED_BEFORE = {
 }
 
 
-def per_row_reason(
-    model: Any, model_kwargs: dict, key: str, batch: int, past: int, device: torch.device | str
-) -> str | None:
-    """Why this call cannot decode row by row (None when it can); ``device``: where the inputs are."""
-    cache = model_kwargs.get(key)
-    layers = list(getattr(cache, "layers", []) or [])
+def row_family_reason(model: Any, batch: int) -> str | None:
+    """Why a batch of this model cannot progress row by row whatever its cache (None: it can)."""
     if batch < 2:
         return "one row"
     if getattr(model.config, "is_encoder_decoder", False):
@@ -95,6 +100,17 @@ def per_row_reason(
         return f"{model_type}: {ROWS_REFUSED[model_type]}"
     if model_type in ROWS_REFUSED_BEFORE and RELEASE < Version(ROWS_REFUSED_BEFORE[model_type][0]):
         return f"{model_type}: {ROWS_REFUSED_BEFORE[model_type][1]}"
+    return None
+
+
+def per_row_reason(
+    model: Any, model_kwargs: dict, key: str, batch: int, past: int, device: torch.device | str
+) -> str | None:
+    """Why this call cannot decode row by row (None when it can); ``device``: where the inputs are."""
+    cache = model_kwargs.get(key)
+    layers = list(getattr(cache, "layers", []) or [])
+    if (reason := row_family_reason(model, batch)) is not None:
+        return reason
     if not layers or not hasattr(cache, "batch_select_indices") or "Static" in type(cache).__name__:
         return f"a {type(cache).__name__} (rows need a dynamic cache whose rows can be dropped)"
     if any(getattr(layer, "keys", None) is None for layer in layers) or cache_length(cache) != past:
@@ -118,6 +134,18 @@ def per_row_reason(
     if extra:
         return f"step inputs {extra} that would have to follow the rows"
     return None
+
+
+class RowModel(Protocol):
+    """What :func:`solve_rows` drives: :class:`RowForward` (eager) or ``static_rows.StaticRows`` (fixed shapes)."""
+
+    rows: torch.LongTensor
+
+    def run(self, tokens: torch.LongTensor) -> torch.Tensor: ...
+
+    def keep(self, accepted: torch.LongTensor, fed: int, longest: int | None = None) -> None: ...
+
+    def select(self, keep: torch.Tensor) -> None: ...
 
 
 class RowForward:
@@ -160,9 +188,10 @@ class RowForward:
         self.slots += width
         return logits
 
-    def keep(self, accepted: torch.LongTensor, fed: int) -> None:
-        """Keep each row's first ``accepted[b]`` slots of the last pass (``fed`` wide); the rest become holes."""
-        longest = int(accepted.max())
+    def keep(self, accepted: torch.LongTensor, fed: int, longest: int | None = None) -> None:
+        """Keep each row's first ``accepted[b]`` slots of the last pass (``fed`` wide); the rest become holes.
+        ``longest``: ``accepted.max()`` when the caller has read it already."""
+        longest = int(accepted.max()) if longest is None else longest
         self.kwargs[self.key] = rollback(self.cache, self.slots, self.slots - fed + longest)
         self.slots += longest - fed
         kept = torch.arange(longest, device=accepted.device)[None, :] < accepted[:, None]
@@ -220,7 +249,7 @@ def _batch_of(cache: Any, mask: torch.Tensor | None) -> int:
 
 def solve_rows(
     out: Output,
-    model: RowForward,
+    model: RowModel,
     *,
     horizon: int,
     guess: InitialGuess,
@@ -228,6 +257,7 @@ def solve_rows(
     stats: JacobiStats,
     refine: Refiner | None = None,
     width: WidthPolicy | None = None,
+    acceptance: Acceptance | None = None,
 ) -> None:
     """Decode until ``out`` stops or is full, each row at its own pace, block after block.
 
@@ -242,7 +272,7 @@ def solve_rows(
         model.select(out.unfinished[model.rows])
         n = min(horizon, out.remaining)
         state = _Block(out, model.rows, guess(out.ids, out.prompt_length, n).to(device), final=n == out.remaining)
-        while state.step(model, logits_processor, stats, width):
+        while state.step(model, logits_processor, stats, width, acceptance):
             if refine is not None:
                 state.refine(refine, out)
         stats.iterations.append(state.passes)
@@ -268,26 +298,42 @@ class _Block:
         self.last_change = torch.zeros_like(self.block)
         self.eos = out.eos_ids
         self.passes = 0
+        # what the loop reads on the host, refreshed by each pass's one read (see ``_read``)
+        self.widest, self.leaving_rows, self.held_rows = self.n, 0, len(rows)
+        self.done_span = (0, 0)
+        self.live: torch.LongTensor | None = None
 
     def open(self) -> torch.LongTensor:
         return (self.n - self.done) * (~self.ended).long()
 
-    def step(self, model: RowForward, processors: LogitsProcessorList, stats: JacobiStats, width: Any) -> bool:
+    def step(
+        self,
+        model: RowModel,
+        processors: LogitsProcessorList,
+        stats: JacobiStats,
+        width: Any,
+        acceptance: Acceptance | None = None,
+    ) -> bool:
         """One pass over the rows still open; False once none is.
 
         Rows that are done leave in groups of at least a quarter of the rows held: dropping rows copies
-        the cache, keeping a done row costs its share of every later pass.
+        the cache, keeping a done row costs its share of every later pass. What the loop needs on the host
+        (the widest open row, how many rows may leave, the longest accepted run) comes in one read per pass.
         """
-        open_ = self.open()
-        leaving = (self.ended | ((open_ == 0) & self.final)) & self.held
-        if 4 * int(leaving.sum()) >= int(self.held.sum()) or not bool((open_ > 0).any()):
+        if self.leaving_rows and (4 * self.leaving_rows >= self.held_rows or self.widest == 0):
+            leaving = self._leaving(self.open())
             model.select(~leaving[self.held])
             self.held &= ~leaving
-        if not bool((open_ > 0).any()):
+            self.held_rows -= self.leaving_rows
+            self.leaving_rows, self.live = 0, None
+        if self.widest == 0:
             return False
-        live = self.held.nonzero().view(-1)
-        fed = open_[live] if width is None else width.cap(open_[live], self.passes)
-        wide = int(fed.max())
+        if self.live is None:
+            self.live = self.held.nonzero().view(-1)  # a read only when rows have left
+        live = self.live
+        open_ = self.open()[live]
+        fed = open_ if width is None else width.cap(open_, self.passes, self.widest)
+        wide = self.widest if width is None else min(self.widest, width.current)
         done = self.done[live]
         block = self.block[live]
         steps = torch.arange(wide, device=block.device)[None, :]
@@ -299,12 +345,16 @@ class _Block:
         stats.tokens_fed += tokens.numel()
         scores = raw
         if len(processors):
-            scores = _scores(processors, self.committed, self._full(self.block, self.pad), self.rows[live], raw, done)
+            full = self._full(self.block, self.pad)
+            scores = _scores(processors, self.committed, full, self.rows[live], raw, done, self.done_span)
         new = scores.argmax(-1)
+        if acceptance is not None and wide > 1:
+            fed_guess = steps[:, 1:] < fed[:, None]  # the rest are scratch columns, not guesses
+            guesses = torch.where(fed_guess, tokens[:, 1:], new[:, :-1])
+            new = torch.cat([acceptance(guesses, new[:, :-1]), new[:, -1:]], dim=1)
         accept = torch.minimum(accepted_length(tokens[:, 1:], new[:, :-1]), fed)
         if width is not None:
             width.observe(self.passes, fed, accept)
-        model.keep(accept, wide)
         target = torch.where(steps < fed[:, None], index, self.n)  # what is not fed lands in a scratch column
         padded = torch.cat([block, block[:, :1]], dim=1)
         changed = padded.gather(1, target) != new
@@ -315,8 +365,26 @@ class _Block:
         if self.eos is not None:
             self.ended[live] |= (torch.isin(new, self.eos) & (steps < accept[:, None])).any(-1)
         self.done[live] = done + accept
-        stats.accepted_per_iteration.append(int(accept[fed > 0].min()))
-        return bool((self.open() > 0).any())
+        longest, fewest = self._read(accept, fed)
+        model.keep(accept, wide, longest)
+        stats.accepted_per_iteration.append(fewest)
+        return self.widest > 0
+
+    def _leaving(self, open_: torch.LongTensor) -> torch.BoolTensor:
+        """Held rows that may leave: their EOS is committed, or the final block converged."""
+        return (self.ended | ((open_ == 0) & self.final)) & self.held
+
+    def _read(self, accept: torch.LongTensor, fed: torch.LongTensor) -> tuple[int, int]:
+        """The pass's one host read: its longest and shortest accepted runs (over the rows fed), and for the next
+        pass the widest open row, how many rows may leave and the span of the live rows' converged tokens."""
+        open_ = self.open()
+        leaving = self._leaving(open_)
+        done = self.done[self.live]
+        fewest = torch.where(fed > 0, accept, self.n + 1).min()
+        values = [accept.max(), fewest, open_.max(), leaving.sum(), done.min(), done.max()]
+        longest, fewest, self.widest, self.leaving_rows, low, high = torch.stack(values).tolist()
+        self.done_span = (low, high)
+        return longest, fewest
 
     def refine(self, refine: Refiner, out: Output) -> None:
         """New guesses for the open positions from the prefix every row converged; converged tokens stay.
@@ -352,17 +420,19 @@ def _scores(
     live: torch.LongTensor,
     raw: torch.Tensor,
     done: torch.LongTensor,
+    done_span: tuple[int, int],
 ) -> torch.Tensor:
     """Processed scores for the live rows' fed positions: the processors see the prefix AR would have there.
 
     Rows start at different block positions, so the scores are laid out by block position from the
     lowest open one and processed as one window over the whole batch (processors may hold per-row
-    state), then read back per row. ``committed`` and ``block`` cover the batch, ``live`` picks rows.
+    state), then read back per row. ``committed`` and ``block`` cover the batch, ``live`` picks rows;
+    ``done_span`` brackets the live rows' ``done`` (read on the host with the pass's other values).
     """
     n = block.shape[1]
-    start = int(done.min())
+    start = done_span[0]
     wide, vocab = raw.shape[1], raw.shape[-1]
-    span = min(n, int(done.max()) + wide) - start
+    span = min(n, done_span[1] + wide) - start
     offset = torch.arange(span, device=raw.device)[None, :] + start - done[:, None]  # row's output at each position
     aligned = raw.new_zeros(block.shape[0], span, vocab)
     aligned[live] = raw.gather(1, offset.clamp(0, wide - 1)[..., None].expand(-1, -1, vocab))

@@ -37,6 +37,7 @@ __all__ = [
     "check_filled",
     "check_static",
     "compile_options",
+    "compiled_ar_config",
     "compiled_ar_kwargs",
     "compiled_forward",
     "pass_widths",
@@ -87,8 +88,30 @@ def compiled_ar_kwargs(device: torch.device) -> dict[str, Any]:
     return {"cache_implementation": "static", "compile_config": config}
 
 
+def compiled_ar_config(generation_config: Any, options: Mapping[str, Any], device: torch.device) -> Any:
+    """A copy of ``generation_config`` that makes generate's own loop run its compiled static-cache AR, with
+    ``compile=``'s keywords where transformers' ``CompileConfig`` has them (True: transformers' defaults)."""
+    import copy
+    import dataclasses
+
+    from transformers.generation.configuration_utils import CompileConfig
+
+    names = {f.name for f in dataclasses.fields(CompileConfig)}
+    config = copy.deepcopy(generation_config)
+    config.compile_config = CompileConfig(**{k: v for k, v in options.items() if k in names and k != "dynamic"})
+    config.compile_config._compile_all_devices = torch.device(device).type == "cpu"
+    return config
+
+
+# graphs Dynamo may keep per code object: one per batch size and fixed width (Dynamo's default, 8, would send the
+# ninth shape, e.g. the third batch size at four widths, silently to the eager forward)
+RECOMPILE_LIMIT = 64
+
+
 def compiled_forward(model: Any, options: Mapping[str, Any]) -> Any:
     """``torch.compile(model.forward, **options)``, built once per model and options."""
+    config = torch._dynamo.config
+    config.recompile_limit = max(config.recompile_limit, RECOMPILE_LIMIT)
     key = tuple(sorted((k, repr(v)) for k, v in options.items()))
     per_model = _compiled.setdefault(model, {})
     if key not in per_model:
@@ -221,7 +244,8 @@ class StaticBlocks:
     (the horizon): a pass with ``r`` open positions feeds the narrowest of :func:`pass_widths` that
     holds them. ``prompt_mask`` is the ``[batch, prompt]`` attention mask of the prefill (None: no
     padding). The cache must hold ``prompt + new tokens + width`` positions. The first use of a shape
-    set runs each width once (its compilation), so that no later pass compiles.
+    set runs each width once (its compilation), so that no later pass compiles. ``widths``: the fixed
+    widths, widest first (default :func:`pass_widths`; ``horizon="auto"`` adds 1, compiled AR's step).
     """
 
     def __init__(
@@ -233,12 +257,13 @@ class StaticBlocks:
         width: int,
         prompt_ids: torch.LongTensor,
         prompt_mask: torch.Tensor | None,
+        widths: tuple[int, ...] | None = None,
     ) -> None:
         self.model = model
         self.forward = forward
         self.key = key
         self.cache = cache
-        self.widths = pass_widths(width)
+        self.widths = pass_widths(width) if widths is None else tuple(sorted(set(widths), reverse=True))
         self.fed = self.widths[0]
         batch, prompt = prompt_ids.shape
         device = prompt_ids.device
@@ -265,16 +290,28 @@ class StaticBlocks:
         done.add(shapes)
 
     def run(self, sequence: torch.LongTensor, r: int, past: int) -> torch.Tensor:
-        if r > self.widths[0]:
-            raise ValueError(f"a pass of {r} tokens does not fit the fixed window of {self.widths[0]}")
-        self.fed = min(w for w in self.widths if w >= r)
+        self.fed = self.narrowest(r)
         window = self.windows[self.fed]
         window[:, :r] = sequence[:, -r:]
         window[:, r:] = sequence[:, -1:]  # filler: read by no open position
+        positions = self.offsets[self.fed] + past
+        logits = self.forward_window(positions, past)
+        return logits[:, :r].clone()  # a CUDA graph overwrites its outputs on the next replay
+
+    def narrowest(self, r: int) -> int:
+        """The narrowest fixed width that holds ``r`` positions."""
+        if r > self.widths[0]:
+            raise ValueError(f"a pass of {r} tokens does not fit the fixed window of {self.widths[0]}")
+        return min(w for w in self.widths if w >= r)
+
+    def forward_window(self, position_ids: torch.LongTensor, past: int) -> torch.Tensor:
+        """The forward over ``windows[fed]`` written at cache slots ``past ..``; its logits (a CUDA graph's
+        output, overwritten by the next replay: callers copy what they keep)."""
+        window = self.windows[self.fed]
         inputs: dict[str, Any] = {
             "input_ids": window,
             "attention_mask": self.mask,
-            "position_ids": self.offsets[self.fed] + past,
+            "position_ids": position_ids,
             self.key: self.cache,
             "use_cache": True,
             "return_dict": True,
@@ -283,8 +320,7 @@ class StaticBlocks:
             inputs["cache_position"] = torch.arange(past, past + self.fed, device=window.device)
         if self.cudagraphs:
             torch.compiler.cudagraph_mark_step_begin()
-        logits = self.forward(**inputs).logits
-        return logits[:, :r].clone()  # a CUDA graph overwrites its outputs on the next replay
+        return self.forward(**inputs).logits
 
     def keep(self, past: int, fed: int, kept: int) -> None:
         self.cache = rollback(self.cache, past + self.fed, past + kept)

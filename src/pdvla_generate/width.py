@@ -22,7 +22,16 @@ from typing import Any, cast
 
 import torch
 
-__all__ = ["CallTimes", "CommitRates", "PassCost", "WidthPolicy", "candidate_widths", "known_policy", "width_policy"]
+__all__ = [
+    "CallTimes",
+    "CommitRates",
+    "PassCost",
+    "WidthPolicy",
+    "candidate_widths",
+    "known_policy",
+    "measured_costs",
+    "width_policy",
+]
 
 _POLICIES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
@@ -85,20 +94,36 @@ class CommitRates:
     def __init__(self) -> None:
         self.committed: dict[int, float] = {}
         self.fed_rows: dict[int, float] = {}
+        self.pending: dict[int, list[torch.Tensor]] = {}  # per pass [committed, fed rows], still on the device
 
     def rate(self, width: int) -> float:
+        self._settle()
         prior_tokens, prior_rows = max(1.0, width / 2), 1.0
         return (self.committed.get(width, 0.0) + prior_tokens) / (self.fed_rows.get(width, 0.0) + prior_rows)
 
     def seen(self, width: int) -> float:
         """Row-passes observed at ``width`` (one token per pass always commits one: nothing to learn)."""
+        self._settle()
         return float("inf") if width == 1 else self.fed_rows.get(width, 0.0)
 
     def observe(self, width: int, fed: torch.LongTensor, accepted: torch.LongTensor) -> None:
-        """A pass capped at ``width`` fed ``fed[b]`` tokens to row b, which committed ``accepted[b]``."""
+        """A pass capped at ``width`` fed ``fed[b]`` tokens to row b, which committed ``accepted[b]``; counted on
+        the device and read when a width is next chosen (a pass then reads the device once, not three times)."""
         fed_rows = fed > 0
-        self.committed[width] = self.committed.get(width, 0.0) + float(accepted[fed_rows].sum())
-        self.fed_rows[width] = self.fed_rows.get(width, 0.0) + float(fed_rows.sum())
+        counts = torch.stack([torch.where(fed_rows, accepted, 0).sum(), fed_rows.sum()])
+        self.pending.setdefault(width, []).append(counts)
+
+    def _settle(self) -> None:
+        """Bring the passes observed since the last choice to the host, in one read."""
+        if not self.pending:
+            return
+        widths = list(self.pending)
+        device = self.pending[widths[0]][0].device
+        totals = torch.stack([torch.stack([c.to(device) for c in self.pending[w]]).sum(0) for w in widths]).tolist()
+        for width, (committed, rows) in zip(widths, totals):
+            self.committed[width] = self.committed.get(width, 0.0) + float(committed)
+            self.fed_rows[width] = self.fed_rows.get(width, 0.0) + float(rows)
+        self.pending.clear()
 
 
 class CallTimes:
@@ -192,10 +217,11 @@ class WidthPolicy:
         """The table's time for ``passes`` passes that fed ``tokens_fed`` tokens in all."""
         return passes * self.cost(max(1, round(tokens_fed / max(1, passes)))) if passes else 0.0
 
-    def cap(self, open_: torch.LongTensor, pass_index: int) -> torch.LongTensor:
-        """Tokens to feed each row this pass: its open positions, at most the block's width."""
+    def cap(self, open_: torch.LongTensor, pass_index: int, widest: int | None = None) -> torch.LongTensor:
+        """Tokens to feed each row this pass: its open positions, at most the block's width (``widest``:
+        ``open_.max()`` when the caller has read it already)."""
         if pass_index == 0:
-            self.current = self.best(len(open_), int(open_.max()))
+            self.current = self.best(len(open_), int(open_.max()) if widest is None else widest)
         self.chosen.append(self.current)
         return open_.clamp(max=self.current)
 
@@ -203,26 +229,43 @@ class WidthPolicy:
         self.rates.observe(self.current, fed, accepted)
 
 
+def measured_costs(model: Any) -> list[dict[str, Any]]:
+    """The pass-cost tables ``"auto"`` measured on ``model``: batch size, device, dtype, path, horizon, table."""
+    kept = _POLICIES.get(model, {"costs": {}})
+    return [
+        {"rows": key[0], "device": key[1], "dtype": key[2], "path": key[3], "horizon": horizon, **cost.to_dict()}
+        for (key, horizon), cost in kept["costs"].items()
+    ]
+
+
 def _kept(model: Any) -> dict[str, Any]:
     return _POLICIES.setdefault(model, {"rates": CommitRates(), "costs": {}, "times": {}})
 
 
-def known_policy(model: Any, key: Any, horizon: int) -> WidthPolicy | None:
-    """The model's policy for ``key`` if its pass cost was measured already (None: not yet)."""
+def known_policy(model: Any, key: Any, horizon: int, widths: Sequence[int] | None = None) -> WidthPolicy | None:
+    """The model's policy for ``key`` if its pass cost was measured already (None: not yet); ``widths``:
+    the widths it may feed (default :func:`candidate_widths`; the compiled path has its fixed ones)."""
     kept = _POLICIES.get(model)
     cost = None if kept is None else kept["costs"].get((key, horizon))
     if cost is None:
         return None
     times = kept["times"].setdefault((key, horizon), CallTimes())
-    return WidthPolicy(cost, kept["rates"], candidate_widths(horizon), times)
+    return WidthPolicy(cost, kept["rates"], candidate_widths(horizon) if widths is None else sorted(widths), times)
 
 
-def width_policy(model: Any, key: Any, horizon: int, measure: Callable[[Sequence[int]], PassCost]) -> WidthPolicy:
-    """The model's policy for ``key`` (batch size, dtype, device): its pass cost is measured on first use."""
+def width_policy(
+    model: Any,
+    key: Any,
+    horizon: int,
+    measure: Callable[[Sequence[int]], PassCost],
+    widths: Sequence[int] | None = None,
+) -> WidthPolicy:
+    """The model's policy for ``key`` (batch size, dtype, device, path): its pass cost is measured on first use."""
     kept = _kept(model)
     fresh = (key, horizon) not in kept["costs"]
+    widths = candidate_widths(horizon) if widths is None else sorted(widths)
     if fresh:
-        kept["costs"][(key, horizon)] = measure(candidate_widths(horizon))
-    policy = cast(WidthPolicy, known_policy(model, key, horizon))
+        kept["costs"][(key, horizon)] = measure(widths)
+    policy = cast(WidthPolicy, known_policy(model, key, horizon, widths))
     policy.measured_now = fresh  # a call that measured the table is not timed: it paid for the measuring
     return policy

@@ -27,6 +27,7 @@ from ..io import atomic_write_json, atomic_write_text
 from ..machine import machine_info, timed
 from ..policies import checkpoint_path, display_path, load_vla
 from ..sim.options import dataset_root
+from ..width import measured_costs
 from .replay import Observation, replay_observations
 from .tables import markdown_rows, ratio, yes_no
 
@@ -39,6 +40,10 @@ DECODERS: dict[str, dict[str, Any]] = {
     "jacobi_auto": {"decoding": "jacobi", "horizon": "auto"},
 }
 COMPILED_AR = {"decoding": "autoregressive", "compile": True}  # --compiled-ar: the strongest AR, per batch size
+COMPILED = {  # --compiled: the same decoders on Jacobi's fixed-shape path (``static``, ``static_rows``)
+    "ar_compiled": COMPILED_AR,
+    **{f"{name}_compiled": {**options, "compile": True} for name, options in DECODERS.items() if name != "ar"},
+}
 
 
 def _call(policy: Any, group: Sequence[Observation], options: dict[str, Any]) -> tuple[np.ndarray, dict, float]:
@@ -51,9 +56,18 @@ def _call(policy: Any, group: Sequence[Observation], options: dict[str, Any]) ->
     return np.asarray(stats["token_ids"]), stats, seconds
 
 
-def learn(policy: Any, observations: Sequence[Observation], calls: int) -> float:
-    """``horizon="auto"``'s first calls (one observation each): it tries every width once; returns their seconds."""
-    return sum(_call(policy, [observations[c % len(observations)]], DECODERS["jacobi_auto"])[2] for c in range(calls))
+def _autos(decoders: dict[str, dict[str, Any]]) -> list[str]:
+    return [name for name, options in decoders.items() if options.get("horizon") == "auto"]
+
+
+def learn(policy: Any, observations: Sequence[Observation], calls: int, decoders: dict[str, dict[str, Any]]) -> float:
+    """Each ``horizon="auto"`` decoder's first calls (one observation each): it tries every width once; returns
+    their seconds."""
+    return sum(
+        _call(policy, [observations[c % len(observations)]], decoders[name])[2]
+        for name in _autos(decoders)
+        for c in range(calls)
+    )
 
 
 def run(
@@ -75,8 +89,9 @@ def run(
         for name, options in decoders.items():  # warm-up: allocation, and "auto"'s pass-cost measurement
             first[name] = _call(policy, groups[0], options)[2]
             bar.update()
-        for c in range(auto_warmup):  # "auto" times a call at its table's width and one at one token per pass
-            _call(policy, groups[(c + 1) % len(groups)], decoders["jacobi_auto"])
+        for name in _autos(decoders):  # "auto" times a call at its table's width and one at one token per pass
+            for c in range(auto_warmup):
+                _call(policy, groups[(c + 1) % len(groups)], decoders[name])
         seconds: dict[str, list[float]] = {name: [] for name in decoders}
         passes: dict[str, list[int]] = {name: [] for name in decoders}
         fed: dict[str, list[int]] = {name: [] for name in decoders}
@@ -197,6 +212,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--compiled-ar", action="store_true", help="also AR on transformers' static cache with a compiled forward"
     )
+    p.add_argument("--compiled", action="store_true", help="also every decoder compiled (implies --compiled-ar)")
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--per-episode", type=int, default=8)
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/batches_so101.json"))
@@ -221,9 +237,12 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         policy.config.chunk_size,
     )
     with torch.no_grad():
-        learn_s = learn(policy, observations, args.learn)
-        decoders = {**DECODERS, **({"ar_compiled": COMPILED_AR} if args.compiled_ar else {})}
+        decoders = dict(DECODERS)
+        if args.compiled or args.compiled_ar:
+            decoders.update(COMPILED if args.compiled else {"ar_compiled": COMPILED_AR})
+        learn_s = learn(policy, observations, args.learn, decoders)
         records = run(policy, observations, args.batches, args.calls, not args.no_progress, args.auto_warmup, decoders)
+    costs = measured_costs(policy.model)  # what a pass costs against the tokens it feeds, per batch size and path
     report = {
         "benchmark": "pdvla bench batches",
         "machine": machine_info(),
@@ -233,6 +252,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         "new_tokens": policy.chunk_format.n_action_tokens + 1,
         "auto_learning": {"calls": args.learn, "seconds": learn_s, "warmup_calls_per_batch": args.auto_warmup},
         "records": records,
+        "pass_costs": costs,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out, report)

@@ -38,6 +38,11 @@ SETTINGS: dict[str, dict[str, Any]] = {
     "jacobi_rows": {"decoding": "jacobi"},
     "jacobi_auto": {"decoding": "jacobi", "horizon_auto": True},
 }
+COMPILED: dict[str, dict[str, Any]] = {  # --compiled: the same on static caches with compiled forwards
+    "ar_compiled": {"decoding": "autoregressive", "compile": True},
+    "jacobi_rows_compiled": {"decoding": "jacobi", "compile": True},
+    "jacobi_auto_compiled": {"decoding": "jacobi", "horizon_auto": True, "compile": True},
+}
 
 
 def _configure(policy: Any, options: dict[str, Any]) -> None:
@@ -45,6 +50,7 @@ def _configure(policy: Any, options: dict[str, Any]) -> None:
     cfg.decoding = options["decoding"]
     cfg.per_row = options.get("per_row", True)
     cfg.horizon_auto = options.get("horizon_auto", False)
+    cfg.compile = options.get("compile", False)
     cfg.horizon, cfg.init, cfg.refine = None, "random", "none"
     policy.reset()
     policy.forget()
@@ -69,26 +75,35 @@ def _evaluate(policy: Any, env_cfg: Any, batch: int, episodes: int, seed: int) -
 
 
 def run(
-    policy: Any, env_cfg: Any, batches: Sequence[int], episodes_per_env: int, repeats: int, seed: int, progress: bool
+    policy: Any,
+    env_cfg: Any,
+    batches: Sequence[int],
+    episodes_per_env: int,
+    repeats: int,
+    seed: int,
+    progress: bool,
+    settings: dict[str, dict[str, Any]] = SETTINGS,
 ) -> list[dict[str, Any]]:
     """One record per (batch size, setting)."""
     records = []
-    bar = tqdm(total=len(batches) * len(SETTINGS) * repeats, desc="lerobot-eval batches", disable=not progress)
+    bar = tqdm(total=len(batches) * len(settings) * repeats, desc="lerobot-eval batches", disable=not progress)
     for batch in batches:
         episodes = batch * episodes_per_env
-        compute: dict[str, list[float]] = {name: [] for name in SETTINGS}
-        wall: dict[str, list[float]] = {name: [] for name in SETTINGS}
-        passes: dict[str, list[float]] = {name: [] for name in SETTINGS}
+        compute: dict[str, list[float]] = {name: [] for name in settings}
+        wall: dict[str, list[float]] = {name: [] for name in settings}
+        passes: dict[str, list[float]] = {name: [] for name in settings}
         tokens: dict[str, list[np.ndarray]] = {}
         success: dict[str, float] = {}
-        same = {name: True for name in SETTINGS}
-        _configure(policy, SETTINGS["jacobi_auto"])  # untimed: measures the pass cost, tries each width
-        _evaluate(policy, env_cfg, batch, episodes, seed + 10_000)
+        same = {name: True for name in settings}
+        for options in settings.values():  # untimed: compiles; "auto" measures its pass cost, tries each width
+            if options.get("horizon_auto") or options.get("compile"):
+                _configure(policy, options)
+                _evaluate(policy, env_cfg, batch, episodes, seed + 10_000)
         for repeat in range(repeats):
-            names = list(SETTINGS)
+            names = list(settings)
             names = names[repeat % len(names) :] + names[: repeat % len(names)]
             for name in names:
-                _configure(policy, SETTINGS[name])
+                _configure(policy, settings[name])
                 info, seconds = _evaluate(policy, env_cfg, batch, episodes, seed)
                 log = policy.call_log
                 compute[name].append(sum(entry["total_time_s"] for entry in log))
@@ -100,13 +115,13 @@ def run(
                     same[name] &= _same(tokens[name], calls)
                 tokens[name] = calls
                 bar.update()
-        for name in SETTINGS:
+        for name in settings:
             same[name] &= _same(tokens["ar"], tokens[name])
             records.append(
                 {
                     "batch_size": batch,
                     "setting": name,
-                    **SETTINGS[name],
+                    **settings[name],
                     "episodes": episodes,
                     "repeats": repeats,
                     "calls_per_eval": len(tokens[name]),
@@ -153,6 +168,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--image-size", type=int, default=None, help="SO-101 camera size (default: the env's)")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--compiled", action="store_true", help="also AR and Jacobi on static caches, compiled")
     p.add_argument("--out", type=Path, default=None, help="default: benchmarks/results/eval_batches_<env>.json")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -176,7 +192,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     if args.image_size is not None and args.env == "so101":
         env_cfg = dataclasses.replace(env_cfg, image_size=args.image_size)
     policy = PDVLAPolicy.from_pretrained(str(args.policy))
-    records = run(policy, env_cfg, args.batches, args.episodes_per_env, args.repeats, args.seed, not args.no_progress)
+    settings = {**SETTINGS, **(COMPILED if args.compiled else {})}
+    progress = not args.no_progress
+    records = run(policy, env_cfg, args.batches, args.episodes_per_env, args.repeats, args.seed, progress, settings)
     report = {
         "benchmark": "pdvla bench eval (lerobot-eval's eval_policy)",
         "machine": machine_info(),

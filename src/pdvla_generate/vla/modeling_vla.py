@@ -338,6 +338,7 @@ class VLAPolicy:
         self._zero_ids = self._zero_action_ids() if config.zero_bin else None
         self.model = enable(model).eval()
         self.guess_head: GuessHead | None = None
+        self._call_configs: dict[bool, GenerationConfig] = {}
 
     def attach_guess_head(self, head: GuessHead | None) -> VLAPolicy:
         """Use ``head`` for ``init="head"`` (None detaches it); warns when it was trained on other weights."""
@@ -490,8 +491,8 @@ class VLAPolicy:
             "pixel_values": batch["pixel_values"].to(device=device, dtype=dtype),
         }
         prompt_length = inputs["input_ids"].shape[1]
-        options: dict[str, Any] = {"return_dict_in_generate": True, "do_sample": False}
-        options["max_new_tokens"] = self.chunk_format.n_action_tokens + 1
+        compiled_ar = decoding == "autoregressive" and compile
+        options: dict[str, Any] = {"generation_config": self.call_generation_config(compiled_ar)}
         if constrained:
             grammar = ActionGrammar(prompt_length, self.chunk_format, self.action_tokenizer)
             options["logits_processor"] = LogitsProcessorList([grammar])
@@ -504,8 +505,6 @@ class VLAPolicy:
             options["per_row"] = per_row
             if acceptance is not None:
                 options["acceptance"] = acceptance
-        elif compile:
-            options.update(compiled_ar_kwargs(device))
         with torch.no_grad(), _ForwardClock(self.model, once=True) as clock:
             out = self.model.generate(**inputs, decoding=decoding, **options)
         new = out.sequences[:, prompt_length:]
@@ -523,6 +522,20 @@ class VLAPolicy:
             "constrained": constrained,
         }
         return new, stats
+
+    def call_generation_config(self, compiled_ar: bool = False) -> GenerationConfig:
+        """The generation config of every chunk's generate call, built once per policy (``compiled_ar``:
+        transformers' static cache and compiled forward). Given none, generate re-derives one per call and
+        checks the model config for stray generation settings by building a fresh default config, about
+        4.5 ms a call here: a fixed cost of every decoder."""
+        if compiled_ar not in self._call_configs:
+            config = GenerationConfig.from_dict(self.model.generation_config.to_dict())
+            config.update(do_sample=False, return_dict_in_generate=True)
+            config.max_new_tokens = self.chunk_format.n_action_tokens + 1
+            if compiled_ar:
+                config.update(**compiled_ar_kwargs(self.device))
+            self._call_configs[compiled_ar] = config
+        return self._call_configs[compiled_ar]
 
     def acceptance_rule(self, bin_tolerance: int = 0, early_exit: int | None = None) -> Acceptance | None:
         """The opt-in approximate rule for these settings (None: exact decoding): action tokens accepted within
