@@ -250,6 +250,8 @@ def test_width_policy_corrects_its_table_with_timed_calls():
     times.observe_rows(8, decode_s=12.0, prefill_s=2.0, row_tokens=20, passes=4, forward_s=4.0)  # 2 s a pass more
     assert times.overhead() == 2.0 and times.get(8) == 0.6
     assert policy.best(1, 21) == 1, "then one token per pass, to time the reference"
+    times.observe_greedy(seconds=600.0, row_tokens=20)  # the first one-token call (it may compile): not timed
+    assert times.get(1) is None and policy.best(1, 21) == 1, "a compile must not rule one token per pass out"
     times.observe_greedy(seconds=12.0, row_tokens=20)  # its prefill (2 s) comes off: 0.5 s a token
     assert times.get(1) == 0.5
     assert policy.best(1, 21) == 1, "timed, one token per pass beats the timed width 8"

@@ -32,18 +32,28 @@ def _per_pass(m, kwargs, **options) -> float:
     return (long - short) / (p_long - p_short)
 
 
-@pytest.mark.parametrize("path", ["joint", "compiled"])
-def test_the_joint_and_compiled_paths_read_the_device_once_per_pass(path):
+TRACED = {"backend": "eager"}
+PATHS = {
+    "joint": {"horizon": 30, "per_row": False},
+    "compiled joint": {"horizon": 30, "per_row": False, "compile": TRACED},
+    "compiled rows": {"horizon": 30, "compile": TRACED},
+    "rows": {"horizon": 30},
+    "rows auto": {"horizon": "auto"},
+}
+
+
+@pytest.mark.parametrize("path", list(PATHS))
+def test_each_path_reads_the_device_once_or_twice_per_pass(path):
     """The eager joint path prepares each pass's inputs with transformers' ``prepare_inputs_for_generation``, which
-    reads one more value per call before 5.0 (its cache-dependent slicing); the compiled path builds its own."""
-    allowed = 2.0 if path == "joint" and Version(transformers.__version__) < Version("5") else 1.0
+    reads one more value per call before 5.0 (its cache-dependent slicing); the compiled paths build their own. The
+    eager row-by-row path reads once more to decide whether to squeeze its holes out."""
+    allowed = 2.0 if path.startswith("rows") else 1.0
+    if Version(transformers.__version__) < Version("5") and not path.startswith("compiled"):
+        allowed += 1.0
     m = model("llama")
     kwargs = inputs(m, batch_size=2, padding=True)
-    options = {"decoding": "jacobi", "horizon": 30, "per_row": False}
-    if path == "compiled":
-        options = {"decoding": "jacobi", "horizon": 30, "compile": {"backend": "eager"}}
     try:
-        assert _per_pass(m, kwargs, **options) <= allowed
+        assert _per_pass(m, kwargs, decoding="jacobi", **PATHS[path]) <= allowed
     finally:
         torch._dynamo.reset()
 

@@ -227,7 +227,7 @@ def jacobi_generate(
     if known is not None:
         if compiled is not None:  # transformers' own compiled AR: its static cache, its compiled forward
             check_static(model, model_kwargs, family_reason)
-            model_kwargs[key] = static_cache(model, input_ids.shape[0], out.max_length)
+            model_kwargs[key] = static_cache(model, input_ids.shape[0], out.max_length, exact=True)
             generation_config = compiled_ar_config(generation_config, compiled, input_ids.device)
         result = greedy_loop(
             model, input_ids, logits_processor, stopping_criteria, generation_config, model_kwargs, stats

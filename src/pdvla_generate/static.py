@@ -49,7 +49,7 @@ CompileSpec = bool | Mapping[str, Any] | None
 
 # per-token inputs that a decoding step of some families needs beyond ids, mask and positions
 _STEP_INPUTS = ("token_type_ids", "mm_token_type_ids", "rope_deltas")
-_LENGTH_STEP = 64  # caches grow in steps of this many positions, so nearby lengths share one graph
+_LENGTH_STEP = 16  # caches grow in steps of this many positions, so nearby lengths share one graph
 
 _compiled: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _caches: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -156,23 +156,26 @@ def check_static(model: Any, model_kwargs: Mapping[str, Any], family_reason: str
         raise ValueError(f"compile=True supports decoder-only models; {name} is an encoder-decoder")
 
 
-def static_cache(model: Any, batch_size: int, length: int) -> Any:
+def static_cache(model: Any, batch_size: int, length: int, exact: bool = False) -> Any:
     """An empty :class:`~transformers.StaticCache` for ``batch_size`` rows of at least ``length`` positions.
 
     The previous one is reset and reused when it fits (same tensors, so the compiled graph and any
-    CUDA graph stay valid); otherwise a longer one is allocated, rounded up to a multiple of 64.
+    CUDA graph stay valid); otherwise a longer one is allocated, rounded up to a multiple of 16 (a
+    static cache's attention reads every slot, so it is sized close to what a call needs). ``exact``:
+    the cache of the compiled one-token loop, ``length`` long as transformers sizes its own, kept apart.
     """
     from transformers import StaticCache
 
     dtype = next(model.parameters()).dtype
     device = next(model.parameters()).device
-    old = _caches.get(model)
+    kept = _caches.setdefault(model, {})
+    old = kept.get(exact)
     if old is not None:
         fits = old["batch"] == batch_size and old["dtype"] == dtype and old["device"] == device
-        if fits and old["length"] >= length:
+        if fits and (old["length"] == length if exact else old["length"] >= length):
             old["cache"].reset()
             return old["cache"]
-    length = -(-length // _LENGTH_STEP) * _LENGTH_STEP
+    length = length if exact else -(-length // _LENGTH_STEP) * _LENGTH_STEP
     params = inspect.signature(StaticCache.__init__).parameters
     kwargs: dict[str, Any] = {"config": model.config, "max_cache_len": length}
     if "max_batch_size" in params:  # 4.57 allocates eagerly and asks for the batch, dtype and device
@@ -184,7 +187,7 @@ def static_cache(model: Any, batch_size: int, length: int) -> Any:
             f"compile=True supports full-attention static caches; {type(model).__name__}'s has {kinds} layers "
             "(sliding-window or recurrent), whose write offset a fixed-width pass cannot rewind. Use compile=False."
         )
-    _caches[model] = {"cache": made, "batch": batch_size, "dtype": dtype, "device": device, "length": length}
+    kept[exact] = {"cache": made, "batch": batch_size, "dtype": dtype, "device": device, "length": length}
     return made
 
 

@@ -140,6 +140,7 @@ class CallTimes:
         self.samples: dict[int, list[float]] = {}
         self.overheads: list[float] = []
         self.prefills: list[float] = []
+        self.greedy_seen = False
 
     def _add(self, values: list[float], value: float) -> None:
         values.append(value)
@@ -155,7 +156,12 @@ class CallTimes:
             self._add(self.overheads, max(0.0, (decode_s - forward_s) / passes))
 
     def observe_greedy(self, seconds: float, row_tokens: int) -> None:
-        """A call of transformers' one-token loop (its prefill included)."""
+        """A call of transformers' one-token loop (its prefill included). The first at a batch size is not timed:
+        it may compile the loop's forward (``compile=True``) or allocate its cache, and a width timed too slow
+        would never be tried, so never timed, again."""
+        if not self.greedy_seen:
+            self.greedy_seen = True
+            return
         prefill = statistics.median(self.prefills) if self.prefills else 0.0
         self._add(self.samples.setdefault(1, []), max(0.0, seconds - prefill) / max(1, row_tokens))
 

@@ -64,18 +64,20 @@ def test_gpu_script_runs_on_a_cpu(tmp_path: Path) -> None:
     root = Path(__file__).resolve().parents[2]
     env = {**os.environ, "OUT": str(tmp_path), "PYTHON": sys.executable}
     args = ["bash", "benchmarks/gpu.sh", "cpu", "--dtypes", "float32", "--policies", "so101_pdvla",
-            "--seven-b-layers", "1", "--blocks", "1,2", "--rounds", "1", "--repeats", "1"]  # fmt: skip
+            "--seven-b-layers", "1", "--blocks", "1,2", "--rounds", "1", "--repeats", "1",
+            "--vla-batches", "2", "--curve-batches", "1,2"]  # fmt: skip
     subprocess.run(args, cwd=root, env=env, check=True, timeout=600)
     text = (tmp_path / "gpu_cpu.json").read_text()
     report = json.loads(text)
     assert report["device"] == "cpu" and report["device_name"] == "cpu"
     (record,) = report["vla"]
-    assert record["dtype"] == "float32" and record["tokens_per_chunk"] == 21
+    assert record["dtype"] == "float32" and record["tokens_per_chunk"] == 21 and record["batch_size"] == 2
     assert set(record["runs"]) == {"AR", "Jacobi h=1", "Jacobi h=21", "AR compiled", "Jacobi h=1 compiled",
                                    "Jacobi h=21 compiled"}  # fmt: skip
     assert all(run["same_tokens_as_ar"] for run in record["runs"].values())
     assert record["runs"]["Jacobi h=21 compiled"]["passes"] < 20 == record["runs"]["AR compiled"]["passes"]
-    assert set(report["pass_cost"][0]["seconds"]) == {"1", "2"}
+    assert [c["batch_size"] for c in report["pass_cost"]] == [1, 2]
+    assert all(set(curve["seconds"]) == {"1", "2"} for curve in report["pass_cost"])
     assert str(root) not in text and str(tmp_path) not in text  # no absolute path of this machine
     assert (tmp_path / "gpu_cpu.md").read_text().startswith("# `pdvla bench gpu`")
 
@@ -96,6 +98,24 @@ def test_bench_batches_records_every_decoder_per_batch_size(
     assert records[(3, "ar")]["passes_per_call"] == 20 and records[(3, "jacobi_rows")]["passes_per_call"] < 20
     assert "machine" in report and out.with_suffix(".png").stat().st_size > 0
     assert "| 3 | jacobi_auto |" in out.with_suffix(".md").read_text()
+
+
+def test_bench_batches_compiled_decoders_have_ar_tokens(
+    so101_dataset: Path, so101_checkpoint: Path, tmp_path: Path
+) -> None:
+    """``pdvla bench batches --compiled`` (inductor, as users run it): compiled AR and Jacobi's compiled path
+    jointly, row by row and with "auto" at a batch of 2, every chunk equal to AR's; the pass costs recorded."""
+    out = tmp_path / "batches.json"
+    args = ["bench", "batches", "--policy", str(so101_checkpoint), "--dataset", str(so101_dataset),
+            "--batches", "2", "--calls", "1", "--learn", "1", "--auto-warmup", "1", "--episodes", "1",
+            "--per-episode", "4", "--compiled", "--out", str(out), "--no-progress"]  # fmt: skip
+    assert main(args) == 0
+    report = json.loads(out.read_text())
+    records = {r["decoder"]: r for r in report["records"]}
+    compiled = {"ar_compiled", "jacobi_joint_compiled", "jacobi_rows_compiled", "jacobi_auto_compiled"}
+    assert compiled <= set(records) and all(r["same_tokens_as_ar"] for r in records.values())
+    assert records["jacobi_rows_compiled"]["passes_per_call"] < records["ar_compiled"]["passes_per_call"] == 20
+    assert {(c["rows"], c["path"]) for c in report["pass_costs"]} >= {(1, "compiled"), (2, "compiled")}
 
 
 def test_bench_eval_runs_lerobot_eval_batches(so101_checkpoint: Path, tmp_path: Path) -> None:

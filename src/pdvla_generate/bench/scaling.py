@@ -116,7 +116,8 @@ def pass_cost(
     device: torch.device | None = None,
     progress: bool = True,
 ) -> dict[int, float]:
-    """Median seconds of one forward pass of ``b`` tokens on a warm cache of ``prefix``, per block size."""
+    """Median seconds of one forward pass of ``b`` tokens per row on a warm cache of ``prefix`` (its rows: the
+    batch), per block size."""
     from transformers import DynamicCache
 
     device = device or prefix.device
@@ -128,7 +129,7 @@ def pass_cost(
         times: dict[int, list[float]] = {b: [] for b in blocks}
         for _ in tqdm(range(repeats + 1), desc="pass cost", disable=not progress):
             for b in blocks:
-                ids = torch.randint(vocab_size, (1, b), generator=generator).to(device)
+                ids = torch.randint(vocab_size, (prefix.shape[0], b), generator=generator).to(device)
                 _, seconds = timed(lambda ids=ids: forward(ids, cache), device)
                 times[b].append(seconds)
                 rollback(cache, past + b, past)
