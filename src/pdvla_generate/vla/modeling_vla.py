@@ -245,7 +245,7 @@ def shifted_chunk(previous: ArrayLike, executed: int, extrapolate: bool = False)
 
 
 class _ForwardClock:
-    """Counts the model's forward calls and notes when the first one (the prefill) returned.
+    """Counts the model's forward calls and notes when the first one (the prefill) started and returned.
 
     ``once``: the hook removes itself after the prefill, so that no hook sits on a forward that
     transformers compiles for the decoding steps (passes are then counted from the output).
@@ -255,7 +255,13 @@ class _ForwardClock:
         self.model = model
         self.once = once
         self.calls = 0
-        self.start = self.first_end = self.end = 0.0
+        self.start = self.first_start = self.first_end = self.end = 0.0
+
+    def _pre_hook(self, *_: Any) -> None:
+        if self.calls == 0 and not self.first_start:
+            self.first_start = time.perf_counter()
+            if self.once:
+                self._pre_handle.remove()
 
     def _hook(self, *_: Any) -> None:
         self.calls += 1
@@ -266,12 +272,14 @@ class _ForwardClock:
 
     def __enter__(self) -> _ForwardClock:
         self._handle = self.model.register_forward_hook(self._hook)
+        self._pre_handle = self.model.register_forward_pre_hook(self._pre_hook)
         self.start = time.perf_counter()
         return self
 
     def __exit__(self, *exc: Any) -> None:
         self.end = time.perf_counter()
         self._handle.remove()
+        self._pre_handle.remove()
 
 
 def _counters(jacobi: Any, passes: int) -> dict[str, Any]:
@@ -517,6 +525,7 @@ class VLAPolicy:
             "forward_passes": passes,
             "compiled": compile,
             **_counters(jacobi, passes),
+            "prepare_time_s": clock.first_start - clock.start,  # generate's set-up and ours, before the prefill
             "prefill_time_s": clock.first_end - clock.start,
             "decode_time_s": clock.end - clock.first_end,
             "constrained": constrained,
@@ -659,7 +668,7 @@ class VLAPolicy:
         stats["fallback_rows"] = rows
         stats["fallback_token_ids"] = retry["token_ids"]
         stats["fallback_forward_passes"] = retry["forward_passes"]
-        for key in ("prefill_time_s", "decode_time_s"):
+        for key in ("prepare_time_s", "prefill_time_s", "decode_time_s"):
             stats[key] += retry[key]
         return actions, stats
 
