@@ -47,9 +47,6 @@ class StaticRows:
     def cache(self) -> Any:
         return self.passes.cache
 
-    def warm_up(self, sequence: torch.LongTensor, past: int) -> None:
-        self.passes.warm_up(sequence, past)
-
     def run(self, tokens: torch.LongTensor) -> torch.Tensor:
         """Logits ``[rows, W, vocab]`` for ``tokens[b, j]`` of held row ``b`` at position ``next_position + j``."""
         wide = tokens.shape[1]
