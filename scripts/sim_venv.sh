@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Create .venv-sim: Python >= 3.12 (LeRobot 0.6 needs it) with LeRobot, the MuJoCo envs, this package and
-# its LeRobot plugin, at the versions in constraints/sim.txt. Usage: bash scripts/sim_venv.sh [venv-dir]
+# Create .venv-sim: Python >= 3.12 (LeRobot 0.6 needs it) with LeRobot, the MuJoCo envs (SO-101, ALOHA,
+# Meta-World v3), this package and its LeRobot plugin, at the versions in constraints/sim.txt.
+# Usage: bash scripts/sim_venv.sh [venv-dir]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv="${1:-.venv-sim}"

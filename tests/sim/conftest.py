@@ -49,3 +49,21 @@ def so101_checkpoint(so101_dataset: Path, tmp_path_factory: pytest.TempPathFacto
 
     out = tmp_path_factory.mktemp("run")
     return train_policy(so101_dataset, out, steps=30, batch_size=8, vla_overrides=TINY_VLA)
+
+
+@pytest.fixture(scope="session")
+def metaworld_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One expert episode each of reach-v3 and drawer-close-v3 at 32 x 32 (needs metaworld)."""
+    pytest.importorskip("metaworld")
+    from pdvla_generate.sim.metaworld import TaskCycle, collect_metaworld_episode
+    from pdvla_generate.sim.record import record_dataset
+
+    root = tmp_path_factory.mktemp("data") / "metaworld"
+    cycle = TaskCycle("reach-v3,drawer-close-v3", 0, image_size=32)
+    try:
+        record_dataset(lambda s: collect_metaworld_episode(s, cycle.env_for(s)), cycle.seeds(1), root,
+                       "pdvla/test_metaworld", 80, progress=False)  # fmt: skip
+    finally:
+        cycle.close()
+    return root
+

@@ -6,6 +6,7 @@
 - ``pdvla bench scaling`` (:mod:`.scaling`): the cost of one pass per block size, and a 7B projection;
 - ``pdvla bench batches`` (:mod:`.batches`): AR against Jacobi at batch sizes 1 to 50;
 - ``pdvla bench eval`` (:mod:`.eval_batches`): the closed loop at ``lerobot-eval --eval.batch_size=N``;
+- ``pdvla bench suite`` (:mod:`.suite`): a standard multi-task suite (Meta-World) through ``lerobot-eval`` itself;
 - ``pdvla bench precision`` (:mod:`.precision`): bf16 against fp32 in closed loop (flip rate, success);
 - ``pdvla bench model`` (:mod:`.generic`): any causal LM folder or tiny built-in model on synthetic prompts.
 """
@@ -27,6 +28,7 @@ SUBCOMMANDS = {
     "overhead": "the host cost of one pass: Jacobi at horizon 1 against AR, eager and compiled",
     "batches": "AR against Jacobi (joint, row by row, horizon=auto) at batch sizes 1..50 on replayed observations",
     "eval": "the closed loop at lerobot-eval --eval.batch_size=N (eval_policy): AR against Jacobi (needs .venv-sim)",
+    "suite": "a multi-task suite (Meta-World MT10) through lerobot-eval itself: AR against Jacobi (needs .venv-sim)",
     "precision": "bf16 against fp32 in closed loop: success and how often Jacobi's chunk leaves AR's (needs .venv-sim)",
     "gpu": "the one-shot accelerator benchmark (benchmarks/gpu.sh): four decoders per dtype, 7B pass cost",
 }
@@ -56,6 +58,8 @@ def main(argv: Sequence[str] | None = None) -> object:
         from .batches import main as run
     elif command == "eval":
         from .eval_batches import main as run
+    elif command == "suite":
+        from .suite import main as run
     elif command == "precision":
         from .precision import main as run
     elif command == "gpu":

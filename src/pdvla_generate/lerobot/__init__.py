@@ -6,6 +6,6 @@ and ``lerobot-eval --policy.path=...`` find the policy after a pip install. Need
 """
 
 from .configuration_pdvla import PDVLAConfig
-from .envs import AlohaPDVLAEnv, SO101PDVLAEnv
+from .envs import AlohaPDVLAEnv, MetaWorldPDVLAEnv, SO101PDVLAEnv
 
-__all__ = ["AlohaPDVLAEnv", "PDVLAConfig", "SO101PDVLAEnv"]
+__all__ = ["AlohaPDVLAEnv", "MetaWorldPDVLAEnv", "PDVLAConfig", "SO101PDVLAEnv"]

@@ -57,6 +57,9 @@ class PDVLAConfig(PreTrainedConfig):
     in their units; ENV features such as an object's position stay exact) in every training batch, so
     that the clone cannot copy its next action off the exact joint state (``TrainingCollator``). It is
     drawn from torch's global generator, which lerobot-train seeds (``--seed``) and restores on resume.
+    call_log_path: append every decoded chunk (its tasks, token ids, passes and times) to this JSON-lines
+    file, and a ``reset`` line at every episode start: the record of a run that LeRobot's own scripts
+    drive (``lerobot-eval --policy.call_log_path=...``), where the policy object is out of reach.
     """
 
     n_obs_steps: int = 1
@@ -76,6 +79,7 @@ class PDVLAConfig(PreTrainedConfig):
     state_noise: float = 0.0
     on_malformed: str = "constrained"  # re-decode a malformed chunk under the action grammar ("raise": error)
     instruction: str = ""  # used when a batch carries no "task"
+    call_log_path: str | None = None  # JSON lines: every chunk's stats and tokens, a "reset" line per episode
     n_bins: int = 256
     zero_bin: bool = True
     state_bins: int = 256

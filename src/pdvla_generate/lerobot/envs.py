@@ -1,9 +1,11 @@
-"""LeRobot env configs for the wrapped simulations: ``--env.type=so101_pdvla`` and ``aloha_pdvla``.
+"""LeRobot env configs for the wrapped simulations: ``--env.type=so101_pdvla``, ``aloha_pdvla``, ``metaworld_pdvla``.
 
 They differ from the stock configs in what ``lerobot-eval`` needs to score a policy honestly:
 ``info["is_success"]`` is set (the stock SO-101 env only reports ``succeed``, which lerobot-eval
 ignores and then counts every finished episode as a success), and the observation holds the camera
 image *and* the object state (the stock SO-101 ``image_obs=True`` drops the block and goal).
+``metaworld_pdvla`` is LeRobot's own Meta-World env and task handling (``sim/metaworld.py`` says what
+it changes: frames of the configured size, the object state, the episode length).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from ..sim import aloha, so101
 
-__all__ = ["AlohaPDVLAEnv", "SO101PDVLAEnv"]
+__all__ = ["AlohaPDVLAEnv", "MetaWorldPDVLAEnv", "SO101PDVLAEnv"]
 
 
 @dataclass
@@ -26,6 +28,7 @@ class _WrappedEnv(EnvConfig):
     """Features of a ``sim.env.TaskEnv``: one camera, ``agent_pos``, ``environment_state``, the action."""
 
     sim: ClassVar[ModuleType]
+    camera: ClassVar[str]
     dims: ClassVar[tuple[int, int, int]]  # action, agent_pos, environment_state
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
@@ -34,7 +37,7 @@ class _WrappedEnv(EnvConfig):
         raise NotImplementedError
 
     def __post_init__(self) -> None:
-        pixels = f"pixels/{self.sim.CAMERA}"
+        pixels = f"pixels/{self.camera}"
         action, state, env_state = self.dims
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action,)),
@@ -44,7 +47,7 @@ class _WrappedEnv(EnvConfig):
         }
         self.features_map = {
             ACTION: ACTION,
-            pixels: f"{OBS_IMAGES}.{self.sim.CAMERA}",
+            pixels: f"{OBS_IMAGES}.{self.camera}",
             "agent_pos": OBS_STATE,
             "environment_state": OBS_ENV_STATE,
         }
@@ -64,6 +67,7 @@ class SO101PDVLAEnv(_WrappedEnv):
     """SO-101 pick-and-place with random block and goal, a front camera and an honest success flag."""
 
     sim: ClassVar[ModuleType] = so101
+    camera: ClassVar[str] = so101.CAMERA
     dims: ClassVar[tuple[int, int, int]] = (4, so101.STATE_DIM, so101.ENV_STATE_DIM)
     task: str | None = "SO101PickPlace-v0"
     fps: int = 10
@@ -84,6 +88,7 @@ class AlohaPDVLAEnv(_WrappedEnv):
     """ALOHA transfer-cube: top camera (resized), 14 joint positions, the cube position, success at reward 4."""
 
     sim: ClassVar[ModuleType] = aloha
+    camera: ClassVar[str] = aloha.CAMERA
     dims: ClassVar[tuple[int, int, int]] = (14, 14, 3)
     task: str | None = "AlohaTransferCube-v0"
     fps: int = 50
@@ -97,3 +102,46 @@ class AlohaPDVLAEnv(_WrappedEnv):
     @property
     def gym_kwargs(self) -> dict[str, Any]:
         return {"image_size": self.image_shape(), "max_steps": self.episode_length}
+
+
+@EnvConfig.register_subclass("metaworld_pdvla")
+@dataclass
+class MetaWorldPDVLAEnv(_WrappedEnv):
+    """Meta-World v3 through LeRobot's ``MetaworldEnv``: ``task`` is tasks or groups (``mt10``, ``easy``,
+    ``reach-v3``), comma-separated, each scored as its own task as ``--env.type=metaworld`` does."""
+
+    camera: ClassVar[str] = "top"  # LeRobot's name for metaworld's corner2 view
+    dims: ClassVar[tuple[int, int, int]] = (4, 4, 19)  # sim.metaworld's action, STATE_DIM, ENV_STATE_DIM
+    task: str | None = "mt10"
+    fps: int = 80
+    episode_length: int = 200
+    image_size: int = 64
+    multitask_eval: bool = True
+
+    def image_shape(self) -> tuple[int, int]:
+        return (self.image_size, self.image_size)
+
+    @property
+    def package_name(self) -> str:
+        return "pdvla_generate.sim.metaworld"
+
+    @property
+    def gym_id(self) -> str:
+        return f"metaworld/{self.task}"
+
+    @property
+    def gym_kwargs(self) -> dict[str, Any]:
+        return {"image_size": self.image_size, "max_steps": self.episode_length}
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, Any]]:
+        """``{task: {0: vector env}}``, one entry per task, the shape LeRobot's evaluator scores per task."""
+        import gymnasium as gym
+
+        from ..sim.metaworld import MetaWorldTask, resolve_tasks
+
+        vector = gym.vector.AsyncVectorEnv if use_async_envs and n_envs > 1 else gym.vector.SyncVectorEnv
+        kwargs = self.gym_kwargs
+        return {
+            task: {0: vector([lambda t=task: MetaWorldTask(t, **kwargs) for _ in range(n_envs)])}
+            for task in resolve_tasks(self.task or "")
+        }

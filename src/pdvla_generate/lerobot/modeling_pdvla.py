@@ -9,6 +9,7 @@ Every chunk's decoding counters are appended to ``decode_log`` for evaluation.
 
 from __future__ import annotations
 
+import json
 from collections import deque
 from collections.abc import Mapping
 from pathlib import Path
@@ -92,6 +93,13 @@ class PDVLAPolicy(PreTrainedPolicy):
         self.decode_log: list[dict[str, Any]] = []
         coeff = self.config.temporal_ensemble_coeff
         self._ensembler = None if coeff is None else ACTTemporalEnsembler(coeff, self.config.chunk_size)
+        self._log_line({"event": "reset"})
+
+    def _log_line(self, entry: dict[str, Any]) -> None:
+        """One line of ``config.call_log_path`` (appended and flushed: a crash loses no earlier line)."""
+        if self.config.call_log_path:
+            with open(self.config.call_log_path, "a", encoding="utf-8") as log:
+                log.write(json.dumps(entry, default=_plain) + "\n")
 
     def forget(self) -> None:
         """Drop the n-gram memory too (``reset`` keeps it across episodes, as a deployed policy would)."""
@@ -234,6 +242,7 @@ class PDVLAPolicy(PreTrainedPolicy):
         self.decode_log.append({k: v for k, v in stats.items() if not isinstance(v, np.ndarray)})
         if self.call_log is not None:  # across episodes (decode_log is this episode's), e.g. for benchmarks
             self.call_log.append(stats)
+        self._log_line({"event": "chunk", "tasks": [s.instruction for s in samples], **stats})
         device = batch[self.config.camera_keys[0]].device
         return torch.as_tensor(actions, dtype=torch.float32, device=device)
 
@@ -296,6 +305,11 @@ class PDVLAPolicy(PreTrainedPolicy):
             )
         policy.model.load_state_dict(vla.model.state_dict())
         return policy
+
+
+def _plain(value: Any) -> Any:
+    """JSON for the call log: arrays and numpy scalars as lists and numbers."""
+    return value.tolist() if isinstance(value, (np.ndarray, np.generic)) else str(value)
 
 
 def _normalizer_lists(normalizer: ActionNormalizer) -> dict[str, list[float]]:

@@ -1,6 +1,7 @@
 """``pdvla sim {record,dagger,train,distill,train-guess,eval,demo}``: demonstrations, training, AR-vs-Jacobi evaluation.
 
     pdvla sim record --env so101 --episodes 400 --out data/so101_pick_place
+    pdvla sim record --env metaworld --tasks mt10 --episodes 30 --out data/metaworld_mt10
     pdvla sim dagger --policy runs/so101/lerobot --episodes 100 --out data/so101_dagger
     pdvla sim train --dataset data/so101_pick_place --out runs/so101 --steps 3000
     pdvla sim distill --policy runs/so101/lerobot --dataset data/so101_pick_place --out runs/so101_distill
@@ -19,7 +20,7 @@ import argparse
 import json
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -45,22 +46,42 @@ def print_summary(summary: Any) -> None:
     print(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in vars(summary).items()}, indent=2))
 
 
+TASKS_HELP = "metaworld: tasks or groups (mt10, easy, reach-v3, ...), comma-separated; episodes are per task"
+
+
+def live_envs(args: argparse.Namespace, episodes: int) -> tuple[Callable[[int], Any], range, Callable[[], None]]:
+    """The env each seed runs in, the seeds and how to close them: one env (``episodes`` seeds), or for
+    Meta-World one per task of ``--tasks`` (``episodes`` per task, seed i on task i % n)."""
+    if args.env == "metaworld":
+        from .metaworld import TaskCycle
+
+        try:
+            cycle = TaskCycle(args.tasks or "mt10", args.first_seed, image_size=args.image_size)
+        except ValueError as err:
+            raise SystemExit(f"--tasks: {err}") from err
+        return cycle.env_for, cycle.seeds(episodes), cycle.close
+    if args.tasks is not None:
+        raise SystemExit(f"--tasks is for --env metaworld; {args.env} has one task")
+    live = sim_env(args.env).make(**({"image_size": args.image_size} if args.env == "so101" else {}))
+    return lambda _: live, range(args.first_seed, args.first_seed + episodes), live.close
+
+
 def record(args: argparse.Namespace) -> None:
     from .record import record_dataset
 
     env = sim_env(args.env)
     if args.expert != "controller" and args.env != "so101":
         raise SystemExit(f"--expert {args.expert} exists for so101 only")
-    live = env.make(image_size=args.image_size) if args.env == "so101" else None
-    collect = env.collect
-    if live is not None:
-        collect = lambda s: env.collect(s, live, noise=args.noise, expert=args.expert)  # noqa: E731
-    seeds = range(args.first_seed, args.first_seed + args.episodes)
+    options = {"noise": args.noise, "expert": args.expert} if args.env == "so101" else {}
+    if args.env == "aloha":  # its expert builds its own envs: a mocap one to plan, the joint one to replay
+        collect, seeds, close = env.collect, range(args.first_seed, args.first_seed + args.episodes), lambda: None
+    else:
+        env_for, seeds, close = live_envs(args, args.episodes)
+        collect = lambda s: env.collect(s, env_for(s), **options)  # noqa: E731
     try:
         summary = record_dataset(collect, seeds, args.out, env.repo_id, env.fps, env.robot_type, args.videos)
     finally:
-        if live is not None:
-            live.close()
+        close()
     print_summary(summary)
 
 
@@ -73,15 +94,14 @@ def dagger_command(args: argparse.Namespace) -> None:
     env = sim_env(args.env)
     policy = load_lerobot_policy(args.policy)
     configure(policy, Setting("jacobi", None, "warm_start", args.n_action_steps))  # the AR actions, faster
-    live = env.make(**({"image_size": args.image_size} if args.env == "so101" else {}))
-    seeds = range(args.first_seed, args.first_seed + args.episodes)
+    env_for, seeds, close = live_envs(args, args.episodes)
     try:
         summary = record_dataset(
-            lambda s: dagger_episode(policy, live, s, args.beta), seeds, args.out, env.repo_id, env.fps,
+            lambda s: dagger_episode(policy, env_for(s), s, args.beta), seeds, args.out, env.repo_id, env.fps,
             env.robot_type, keep_failed=True,
         )  # fmt: skip
     finally:
-        live.close()
+        close()
     print_summary(summary)
 
 
@@ -104,7 +124,8 @@ def train_command(args: argparse.Namespace) -> None:
         args.dataset, args.out, args.steps, args.chunk_size, args.batch_size, args.lr, args.weight_decay, overrides,
         args.seed, args.init_from, args.state_noise,
     )  # fmt: skip
-    print(f"LeRobot checkpoint: {folder}  (lerobot-eval --policy.path={folder} --env.type=<so101|aloha>_pdvla)")
+    print(f"LeRobot checkpoint: {folder}")
+    print(f"  lerobot-eval --policy.path={folder} --env.type=<so101|aloha|metaworld>_pdvla")
 
 
 def distill_command(args: argparse.Namespace) -> None:
@@ -312,6 +333,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--noise", type=float, default=0.0, help="so101: std of noise on the executed motion (DART)")
     p.add_argument("--expert", default="controller", choices=("controller", "labeller"),
                    help="so101: the shipped stateful controller, or the stateless labeller DAgger uses")  # fmt: skip
+    p.add_argument("--tasks", default=None, help=TASKS_HELP)
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(run_fn=record)
     p = sub.add_parser("export-arrays", help=export_command.__doc__)
@@ -327,6 +349,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--beta", type=float, default=0.0, help="probability of executing the expert's label per step")
     p.add_argument("--n-action-steps", type=int, default=1, help="actions executed per policy call")
     p.add_argument("--image-size", type=int, default=64, help="so101's camera (aloha records at its own size)")
+    p.add_argument("--tasks", default=None, help=TASKS_HELP)
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(run_fn=dagger_command)
     p = sub.add_parser("train", help="train the small VLA (accelerate) and export a LeRobot checkpoint")

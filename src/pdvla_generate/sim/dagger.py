@@ -41,12 +41,12 @@ def dagger_episode(policy: Any, env: Any, seed: int, beta: float = 0.0) -> Episo
     rng = np.random.default_rng(seed)
     policy.reset()
     obs, _ = env.reset(seed=seed)
-    episode = Episode(env.task, seed)
+    episode = Episode(env.task_description, seed)
     done = False
     while not done:
         label = np.asarray(env.expert_label(), dtype=np.float32)
         with torch.no_grad():
-            action = policy.select_action(policy_batch(obs, env.task))[0].cpu().numpy()
+            action = policy.select_action(policy_batch(obs, env.task_description))[0].cpu().numpy()
         episode.frames.append({**observation_frame(obs), ACTION: label})
         obs, _, terminated, truncated, info = env.step(mix_actions(action, label, beta, rng))
         episode.success = episode.success or bool(info["is_success"])

@@ -147,7 +147,7 @@ def rollout(
     obs, _ = env.reset(seed=seed)
     actions, success, done = [], False, False
     while not done:
-        batch, query = policy_batch(obs, env.task), policy.queue_empty
+        batch, query = policy_batch(obs, env.task_description), policy.queue_empty
         with torch.no_grad():
             action = policy.select_action(batch)[0].cpu().numpy()
         if on_query is not None and query:
@@ -256,7 +256,7 @@ def warm_up(policy: Any, env: Any, setting: Setting, seed: int) -> float:
     obs, _ = env.reset(seed=seed)
     start = time.perf_counter()
     with torch.no_grad():
-        policy.select_action(policy_batch(obs, env.task))
+        policy.select_action(policy_batch(obs, env.task_description))
     return time.perf_counter() - start
 
 

@@ -37,7 +37,14 @@ def _aloha() -> SimEnv:
     return SimEnv("aloha", "pdvla/aloha_transfer_cube", 50, "aloha", aloha.make_aloha_env, aloha.collect_aloha_episode)
 
 
-ENVS: dict[str, Callable[[], SimEnv]] = {"so101": _so101, "aloha": _aloha}
+def _metaworld() -> SimEnv:
+    from . import metaworld
+
+    make, collect = metaworld.make_metaworld_env, metaworld.collect_metaworld_episode
+    return SimEnv("metaworld", "pdvla/metaworld", 80, "sawyer", make, collect)
+
+
+ENVS: dict[str, Callable[[], SimEnv]] = {"so101": _so101, "aloha": _aloha, "metaworld": _metaworld}
 
 
 def sim_env(name: str) -> SimEnv:
