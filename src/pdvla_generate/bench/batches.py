@@ -191,13 +191,13 @@ def plot(records: Sequence[dict[str, Any]], path: Path, title: str = "") -> Path
 
 
 def batch_sizes(text: str) -> list[int]:
-    """``--batches``: comma-separated positive integers."""
+    """Batch sizes (``--batches``, ``--batch-sizes``): comma-separated positive integers."""
     try:
         sizes = [int(b) for b in text.split(",")]
     except ValueError:
         sizes = []
     if not sizes or any(b < 1 for b in sizes):
-        raise argparse.ArgumentTypeError(f"--batches must be comma-separated positive integers, got {text!r}")
+        raise argparse.ArgumentTypeError(f"batch sizes must be comma-separated positive integers, got {text!r}")
     return sizes
 
 

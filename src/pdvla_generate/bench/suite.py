@@ -31,6 +31,7 @@ from tqdm.auto import tqdm
 from ..io import atomic_save_figure, atomic_write_json, atomic_write_text
 from ..machine import machine_info
 from ..policies import display_path
+from .batches import batch_sizes
 from .tables import markdown_rows, wilson_interval
 
 __all__ = ["SETTINGS", "episode_chunks", "main", "read_call_log", "same_episodes", "settings_for"]
@@ -266,13 +267,6 @@ def write(args: argparse.Namespace, records: Sequence[dict[str, Any]]) -> None:
     plot([{**r, "env": args.env} for r in records], args.out.with_suffix(".png"))
 
 
-def _batch_sizes(text: str) -> list[int]:
-    sizes = [int(t) for t in text.split(",") if t.strip()]
-    if not sizes or min(sizes) < 1:
-        raise argparse.ArgumentTypeError(f"give positive batch sizes, comma-separated, got {text!r}")
-    return sizes
-
-
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="pdvla bench suite", description=__doc__.splitlines()[0])
     p.add_argument("--policy", type=Path, required=True, help="a LeRobot pdvla checkpoint folder")
@@ -281,7 +275,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--settings", default="jacobi,jacobi_best", help=f"besides ar: any of {', '.join(SETTINGS)}")
     p.add_argument("--horizons", default="", help="also Jacobi (random init) at these horizons, comma-separated")
     p.add_argument("--episodes", type=int, default=10, help="per task and setting")
-    p.add_argument("--batch-sizes", type=_batch_sizes, default=[1], help="--eval.batch_size values, comma-separated")
+    p.add_argument("--batch-sizes", type=batch_sizes, default=[1], help="--eval.batch_size values, comma-separated")
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--threads", type=int, default=1, help="torch threads per lerobot-eval (OMP_NUM_THREADS)")
     p.add_argument("--lerobot-arg", action="append", default=[], help="passed on to lerobot-eval (repeatable)")
