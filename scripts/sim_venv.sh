@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Create .venv-sim: Python >= 3.12 (LeRobot 0.6 needs it) with LeRobot, the MuJoCo envs (SO-101, ALOHA,
-# Meta-World v3), this package and its LeRobot plugin, at the versions in constraints/sim.txt.
+# Meta-World v3, LIBERO with its scene assets), this package and its LeRobot plugin, at the versions in constraints/sim.txt.
 # Usage: bash scripts/sim_venv.sh [venv-dir]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,4 +17,4 @@ if [ -z "$python" ]; then
   exit 1
 fi
 [ -x "$venv/bin/python" ] || "$python" -m venv "$venv"
-"$venv/bin/pip" install -q -c constraints/sim.txt -e ".[sim,test]" -e plugins/lerobot_policy_pdvla -e plugins/lerobot_robot_pdvla_sim
+"$venv/bin/pip" install -q -c constraints/sim.txt -e ".[sim,libero,test]" -e plugins/lerobot_policy_pdvla -e plugins/lerobot_robot_pdvla_sim

@@ -28,6 +28,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("vla", ("pdvla_generate.vla.*",)),
     ("sim tasks", ("pdvla_generate.sim", "pdvla_generate.sim.env", "pdvla_generate.sim.episodes",
                    "pdvla_generate.sim.so101", "pdvla_generate.sim.aloha", "pdvla_generate.sim.metaworld",
+                   "pdvla_generate.sim.libero",
                    "pdvla_generate.sim.tasks")),
     ("lerobot", ("pdvla_generate.lerobot.*",)),
     ("policies", ("pdvla_generate.policies",)),

@@ -29,6 +29,7 @@ SHIPPED = {
     "so101_pdvla_draft": "a 132k-parameter draft of so101_pdvla for assisted generation",
     "aloha_pdvla": "ALOHA transfer-cube, noise on the joint state in training",
     "metaworld_mt10_pdvla": "Meta-World MT10, one policy for ten tasks, the task description in the prompt",
+    "libero_object_pdvla": "LIBERO-Object, one policy for ten tasks, 7-DoF actions in 37-token chunks (the paper's l)",
 }
 
 

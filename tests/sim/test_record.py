@@ -59,6 +59,20 @@ def test_state_noise_is_on_the_joints_only(so101_dataset):
         pdvla_config(dataset, state_noise=-1.0)
 
 
+def test_a_policy_of_several_datasets_knows_every_datasets_tasks(so101_dataset, tmp_path):
+    """Datasets recorded apart (LIBERO's two halves) hold different tasks: the exported policy's config lists
+    them all, in order, or its rebuilt tokenizer would not be the trained one (negative control: the first's)."""
+    from pdvla_generate.sim.train import pdvla_config
+
+    first = load_lerobot_dataset(so101_dataset)
+    other = tmp_path / "other"
+    record_dataset(lambda s: _fake_episode(s, True), [0], other, "pdvla/test_other", 10, progress=False)
+    second = load_lerobot_dataset(other)
+    tasks = [str(t) for t in first.meta.tasks.index] + [str(t) for t in second.meta.tasks.index]
+    assert len(set(tasks)) == 2 and pdvla_config([first, second]).tasks == tasks
+    assert pdvla_config(first).tasks == tasks[:1]
+
+
 def _fake_episode(seed: int, success: bool) -> Episode:
     frame = {STATE: np.full(3, seed, np.float32), ACTION: np.zeros(2, np.float32)}
     return Episode("task", seed, [dict(frame), dict(frame)], success)

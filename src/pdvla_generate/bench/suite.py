@@ -4,7 +4,9 @@ Every (task, setting) is one run of the ``lerobot-eval`` command (LeRobot's env 
 rollout loop and scoring; our policy through its plugin), with ``--policy.call_log_path`` so the policy
 writes every chunk it decodes. The settings of a task run back to back in rotated order, on the same
 seeds; a setting's episode has AR's actions when every chunk's tokens, call by call, equal AR's.
-Results are written after every task, so an interrupted run keeps what it measured.
+Results are written after every task, so an interrupted run keeps what it measured. ``--jobs 2`` runs two
+tasks side by side, each ``lerobot-eval`` on one core (torch and Mesa's software renderer one thread each):
+for suites whose simulator costs more than the policy (LIBERO).
 
 Per (task, setting): success (LeRobot's ``pc_success``), the chunk latency (the policy's own compute:
 prefill, decoding, detokenising), Hz (actions per second of that compute: ``n_action_steps`` per
@@ -21,8 +23,10 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +38,10 @@ from ..policies import display_path
 from .batches import batch_sizes
 from .tables import markdown_rows, wilson_interval
 
-__all__ = ["SETTINGS", "episode_chunks", "main", "read_call_log", "same_episodes", "settings_for"]
+__all__ = [
+    "SETTINGS", "episode_chunks", "expand_tasks", "main", "read_call_log", "same_episodes", "settings_for",
+    "task_options",
+]  # fmt: skip
 
 SETTINGS: dict[str, list[str]] = {
     "ar": ["--policy.decoding=autoregressive"],
@@ -90,18 +97,21 @@ def same_episodes(reference: Sequence[Sequence[list[int]]], other: Sequence[Sequ
 
 def _lerobot_eval(
     policy: Path, env_type: str, task: str, options: Sequence[str], episodes: int, batch: int, seed: int,
-    work: Path, extra: Sequence[str], threads: int,
+    work: Path, extra: Sequence[str], threads: int, single_core: bool = False,
 ) -> tuple[dict[str, Any], list[list[dict[str, Any]]], float]:  # fmt: skip
-    """One ``lerobot-eval`` run: its ``eval_info.json``, the policy's call log by rollout, the wall time."""
+    """One ``lerobot-eval`` run: its ``eval_info.json``, the policy's call log by rollout, the wall time.
+    ``single_core`` (runs side by side) also keeps Mesa's software renderer to one thread."""
     log = work / "calls.jsonl"
     command = [
         str(Path(sys.executable).with_name("lerobot-eval")), f"--policy.path={policy}", "--policy.device=cpu",
-        f"--env.type={env_type}", f"--env.task={task}", f"--eval.n_episodes={episodes}", f"--eval.batch_size={batch}",
+        f"--env.type={env_type}", *task_options(task), f"--eval.n_episodes={episodes}", f"--eval.batch_size={batch}",
         "--eval.use_async_envs=false", f"--seed={seed}", f"--output_dir={work / 'eval'}",
         f"--policy.call_log_path={log}", *options, *extra,
     ]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1"}
     env.setdefault("MUJOCO_GL", "egl")
+    if single_core:
+        env["LP_NUM_THREADS"] = "1"
     start = time.perf_counter()
     done = subprocess.run(command, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - start
@@ -109,6 +119,26 @@ def _lerobot_eval(
         raise RuntimeError(f"lerobot-eval failed ({' '.join(command)}):\n{done.stdout[-2000:]}{done.stderr[-4000:]}")
     info = json.loads((work / "eval" / "eval_info.json").read_text(encoding="utf-8"))
     return info, read_call_log(log), wall
+
+
+def task_options(task: str) -> list[str]:
+    """lerobot-eval's task flags: ``--env.task=reach-v3``, or for a LIBERO ``suite/id`` the suite and its task id."""
+    suite, _, task_id = task.partition("/")
+    return [f"--env.task={suite}", f"--env.task_ids=[{task_id}]"] if task_id else [f"--env.task={task}"]
+
+
+def expand_tasks(env_type: str, spec: str) -> list[str]:
+    """The tasks a ``--tasks`` value names: Meta-World names or groups, a LIBERO suite (``suite/id`` each)."""
+    if env_type.startswith("metaworld"):
+        from ..sim.metaworld import resolve_tasks
+
+        return resolve_tasks(spec)
+    if env_type.startswith("libero"):
+        from ..sim.libero import parse_tasks, resolve_libero_tasks
+
+        suite, ids = parse_tasks(spec)
+        return [f"{suite}/{t}" for t in resolve_libero_tasks(suite, ids)[1]]
+    return [t for t in spec.split(",") if t.strip()]
 
 
 def _episode_successes(info: dict[str, Any]) -> list[bool]:
@@ -137,6 +167,7 @@ def _record(task: str, setting: str, info: dict, rollouts: list, wall: float, n_
         "hz": n_action_steps / statistics.mean(compute),
         "passes_per_chunk": statistics.mean(passes),
         "tokens_per_pass": chunks[0]["new_tokens"] / statistics.mean(passes),
+        "fixed_tokens_per_chunk": statistics.mean(c["fixed_tokens"] for c in chunks),  # the paper's count
         "eval_wall_s": wall,
     }
 
@@ -147,25 +178,34 @@ def run(args: argparse.Namespace, settings: dict[str, list[str]], tasks: Sequenc
     config = json.loads((args.policy / "config.json").read_text(encoding="utf-8"))
     names = list(settings)
     bar = tqdm(total=len(tasks) * len(names) * len(args.batch_sizes), desc="lerobot-eval", disable=args.no_progress)
-    for batch in args.batch_sizes:
-        for index, task in enumerate(tasks):
-            order = names[index % len(names) :] + names[: index % len(names)]
-            tokens: dict[str, list[list[list[int]]]] = {}
-            found: dict[str, dict[str, Any]] = {}
-            for name in order:
+    lock = threading.Lock()
+
+    def one_task(batch: int, index: int, task: str) -> None:
+        order = names[index % len(names) :] + names[: index % len(names)]
+        tokens: dict[str, list[list[list[int]]]] = {}
+        found: dict[str, dict[str, Any]] = {}
+        for name in order:
+            with tempfile.TemporaryDirectory(prefix="pdvla_suite_") as work:
+                info, rollouts, wall = _lerobot_eval(
+                    args.policy, args.env, task, settings[name], args.episodes, batch, args.seed, Path(work),
+                    args.lerobot_arg, args.threads, single_core=args.jobs > 1,
+                )  # fmt: skip
+            found[name] = _record(task, name, info, rollouts, wall, config["n_action_steps"])
+            tokens[name] = episode_chunks(rollouts)
+            with lock:
                 bar.set_postfix(batch=batch, task=task, setting=name)
-                with tempfile.TemporaryDirectory(prefix="pdvla_suite_") as work:
-                    info, rollouts, wall = _lerobot_eval(
-                        args.policy, args.env, task, settings[name], args.episodes, batch, args.seed, Path(work),
-                        args.lerobot_arg, args.threads,
-                    )  # fmt: skip
-                found[name] = _record(task, name, info, rollouts, wall, config["n_action_steps"])
-                tokens[name] = episode_chunks(rollouts)
                 bar.update()
+        with lock:
             for name in names:
                 same = same_episodes(tokens["ar"], tokens[name])
                 records.append({**found[name], "same_actions_as_ar": same, "all_same_as_ar": all(same)})
+            records.sort(key=lambda r: (r["batch_size"], tasks.index(r["task"]), names.index(r["setting"])))
             write(args, records)
+
+    for batch in args.batch_sizes:  # --jobs tasks at a time, each task's settings back to back
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            for done in [pool.submit(one_task, batch, i, task) for i, task in enumerate(tasks)]:
+                done.result()
     bar.close()
     return records
 
@@ -190,6 +230,7 @@ def overall(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 "hz": statistics.mean(r["hz"] for r in group),
                 "chunk_latency_ms": statistics.median(r["chunk_latency_ms"] for r in group),
                 "passes_per_chunk": statistics.mean(r["passes_per_chunk"] for r in group),
+                "fixed_tokens_per_chunk": statistics.mean(r.get("fixed_tokens_per_chunk", 0.0) for r in group),
                 "episodes_with_ar_actions": f"{sum(same)}/{len(same)}",
             }
         )
@@ -207,11 +248,13 @@ def markdown(records: Sequence[dict[str, Any]]) -> str:
         ),
     )
     pooled = markdown_rows(
-        ("batch", "setting", "episodes", "success [95% CI]", "chunk ms", "Hz", "passes/chunk", "AR's actions"),
+        ("batch", "setting", "episodes", "success [95% CI]", "chunk ms", "Hz", "passes/chunk", "fixed tokens",
+         "AR's actions"),
         (
             [str(r["batch_size"]), r["setting"], str(r["episodes"])]
             + [f"{r['success']:.2f} [{r['success_ci95'][0]:.2f}, {r['success_ci95'][1]:.2f}]"]
             + [f"{r['chunk_latency_ms']:.1f}", f"{r['hz']:.0f}", f"{r['passes_per_chunk']:.2f}"]
+            + [f"{r['fixed_tokens_per_chunk']:.2f}"]
             + [r["episodes_with_ar_actions"]]
             for r in overall(records)
         ),
@@ -253,6 +296,7 @@ def write(args: argparse.Namespace, records: Sequence[dict[str, Any]]) -> None:
         "benchmark": "pdvla bench suite (lerobot-eval)",
         "machine": machine_info(),
         "torch_threads_per_eval": args.threads,
+        "jobs": args.jobs,
         "policy": display_path(args.policy),
         "env": args.env,
         "episodes_per_task": args.episodes,
@@ -271,21 +315,23 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="pdvla bench suite", description=__doc__.splitlines()[0])
     p.add_argument("--policy", type=Path, required=True, help="a LeRobot pdvla checkpoint folder")
     p.add_argument("--env", default="metaworld_pdvla", help="the --env.type of lerobot-eval")
-    p.add_argument("--tasks", default="mt10", help="tasks or groups, comma-separated (each scored on its own)")
+    p.add_argument("--tasks", default="mt10", help="Meta-World tasks or groups, comma-separated, or a LIBERO suite "
+                   "or SUITE/ID,ID (each task scored on its own)")  # fmt: skip
     p.add_argument("--settings", default="jacobi,jacobi_best", help=f"besides ar: any of {', '.join(SETTINGS)}")
     p.add_argument("--horizons", default="", help="also Jacobi (random init) at these horizons, comma-separated")
     p.add_argument("--episodes", type=int, default=10, help="per task and setting")
     p.add_argument("--batch-sizes", type=batch_sizes, default=[1], help="--eval.batch_size values, comma-separated")
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--threads", type=int, default=1, help="torch threads per lerobot-eval (OMP_NUM_THREADS)")
+    p.add_argument("--jobs", type=int, default=1, help="tasks run side by side (one core each: at most the cores)")
     p.add_argument("--lerobot-arg", action="append", default=[], help="passed on to lerobot-eval (repeatable)")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/metaworld.json"))
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if not (args.policy / "config.json").is_file():
         p.error(f"--policy {args.policy} holds no config.json: give a LeRobot pdvla checkpoint folder")
-    if args.episodes < 1 or args.threads < 1:
-        p.error("--episodes and --threads must be positive")
+    if args.episodes < 1 or args.threads < 1 or args.jobs < 1:
+        p.error("--episodes, --threads and --jobs must be positive")
     return args
 
 
@@ -294,12 +340,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     try:
         horizons = [int(h) for h in args.horizons.split(",") if h.strip()]
         settings = settings_for([s for s in args.settings.split(",") if s.strip()], horizons)
-        if args.env.startswith("metaworld"):
-            from ..sim.metaworld import resolve_tasks
-
-            tasks = resolve_tasks(args.tasks)
-        else:
-            tasks = [t for t in args.tasks.split(",") if t.strip()]
+        tasks = expand_tasks(args.env, args.tasks)
     except ValueError as err:
         raise SystemExit(f"pdvla bench suite: {err}") from err
     records = run(args, settings, tasks)

@@ -4,8 +4,9 @@ They differ from the stock configs in what ``lerobot-eval`` needs to score a pol
 ``info["is_success"]`` is set (the stock SO-101 env only reports ``succeed``, which lerobot-eval
 ignores and then counts every finished episode as a success), and the observation holds the camera
 image *and* the object state (the stock SO-101 ``image_obs=True`` drops the block and goal).
-``metaworld_pdvla`` is LeRobot's own Meta-World env and task handling (``sim/metaworld.py`` says what
-it changes: frames of the configured size, the object state, the episode length).
+``metaworld_pdvla`` and ``libero_pdvla`` are LeRobot's own Meta-World and LIBERO envs and task handling
+(``sim/metaworld.py`` and ``sim/libero.py`` say what they change: frames of the configured size, drawn
+cheaply, the object state, the episode length).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from ..sim import aloha, so101
 
-__all__ = ["AlohaPDVLAEnv", "MetaWorldPDVLAEnv", "SO101PDVLAEnv"]
+__all__ = ["AlohaPDVLAEnv", "LiberoPDVLAEnv", "MetaWorldPDVLAEnv", "SO101PDVLAEnv"]
 
 
 @dataclass
@@ -145,3 +146,48 @@ class MetaWorldPDVLAEnv(_WrappedEnv):
             task: {0: vector([lambda t=task: MetaWorldTask(t, **kwargs) for _ in range(n_envs)])}
             for task in resolve_tasks(self.task or "")
         }
+
+
+@EnvConfig.register_subclass("libero_pdvla")
+@dataclass
+class LiberoPDVLAEnv(_WrappedEnv):
+    """LIBERO through LeRobot's ``LiberoEnv``: ``task`` is a suite (``libero_object``), ``task_ids`` a subset;
+    episode k of a task starts from LIBERO's init state k, as with ``--env.type=libero``; scored per task."""
+
+    camera: ClassVar[str] = "image"  # LeRobot's name for LIBERO's agentview camera
+    dims: ClassVar[tuple[int, int, int]] = (7, 8, 16)  # sim.libero's action, STATE_DIM, ENV_STATE_DIM
+    task: str | None = "libero_object"
+    task_ids: list[int] | None = None
+    fps: int = 20
+    episode_length: int = 220
+    image_size: int = 64
+
+    def image_shape(self) -> tuple[int, int]:
+        return (self.image_size, self.image_size)
+
+    @property
+    def package_name(self) -> str:
+        return "pdvla_generate.sim.libero"
+
+    @property
+    def gym_id(self) -> str:
+        return f"libero/{self.task}"
+
+    @property
+    def gym_kwargs(self) -> dict[str, Any]:
+        return {"image_size": self.image_size, "max_steps": self.episode_length}
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, Any]]:
+        """``{suite: {task_id: vector env}}``; sub-env j of n starts from init states j, j + n, ..."""
+        import gymnasium as gym
+
+        from ..sim.libero import LiberoTask, resolve_libero_tasks
+
+        suite, ids = resolve_libero_tasks(self.task or "", self.task_ids)
+        vector = gym.vector.AsyncVectorEnv if use_async_envs and n_envs > 1 else gym.vector.SyncVectorEnv
+        kwargs = {**self.gym_kwargs, "n_envs": n_envs}
+
+        def make(task_id: int, j: int) -> Any:
+            return LiberoTask(suite, task_id, self.task or "", episode_index=j, **kwargs)
+
+        return {self.task or "": {t: vector([lambda t=t, j=j: make(t, j) for j in range(n_envs)]) for t in ids}}

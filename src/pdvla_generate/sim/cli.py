@@ -2,6 +2,7 @@
 
     pdvla sim record --env so101 --episodes 400 --out data/so101_pick_place
     pdvla sim record --env metaworld --tasks mt10 --episodes 30 --out data/metaworld_mt10
+    pdvla sim record --env libero --tasks libero_object --episodes 20 --first-seed 10 --out data/libero_object
     pdvla sim dagger --policy runs/so101/lerobot --episodes 100 --out data/so101_dagger
     pdvla sim train --dataset data/so101_pick_place --out runs/so101 --steps 3000
     pdvla sim distill --policy runs/so101/lerobot --dataset data/so101_pick_place --out runs/so101_distill
@@ -46,22 +47,33 @@ def print_summary(summary: Any) -> None:
     print(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in vars(summary).items()}, indent=2))
 
 
-TASKS_HELP = "metaworld: tasks or groups (mt10, easy, reach-v3, ...), comma-separated; episodes are per task"
+TASKS_HELP = (
+    "metaworld: tasks or groups (mt10, easy, reach-v3, ...), comma-separated; libero: a suite, or SUITE/ID,ID "
+    "(libero_object/0,3); episodes are per task"
+)
+MULTI_TASK = ("metaworld", "libero")
 
 
 def live_envs(args: argparse.Namespace, episodes: int) -> tuple[Callable[[int], Any], range, Callable[[], None]]:
     """The env each seed runs in, the seeds and how to close them: one env (``episodes`` seeds), or for
-    Meta-World one per task of ``--tasks`` (``episodes`` per task, seed i on task i % n)."""
-    if args.env == "metaworld":
-        from .metaworld import TaskCycle
-
+    Meta-World and LIBERO one per task of ``--tasks`` (``episodes`` per task, seed i on task i % n; LIBERO's
+    ``--first-seed`` is the first of its fixed init states)."""
+    if args.env in MULTI_TASK:
         try:
-            cycle = TaskCycle(args.tasks or "mt10", args.first_seed, image_size=args.image_size)
+            if args.env == "metaworld":
+                from .metaworld import TaskCycle
+
+                cycle: Any = TaskCycle(args.tasks or "mt10", args.first_seed, image_size=args.image_size)
+            else:
+                from .libero import LiberoCycle
+
+                cycle = LiberoCycle(args.tasks or "libero_object", args.first_seed, image_size=args.image_size)
+            seeds = cycle.seeds(episodes)
         except ValueError as err:
-            raise SystemExit(f"--tasks: {err}") from err
-        return cycle.env_for, cycle.seeds(episodes), cycle.close
+            raise SystemExit(f"pdvla sim {args.command}: {err}") from err
+        return cycle.env_for, seeds, cycle.close
     if args.tasks is not None:
-        raise SystemExit(f"--tasks is for --env metaworld; {args.env} has one task")
+        raise SystemExit(f"--tasks is for --env {' or '.join(MULTI_TASK)}; {args.env} has one task")
     live = sim_env(args.env).make(**({"image_size": args.image_size} if args.env == "so101" else {}))
     return lambda _: live, range(args.first_seed, args.first_seed + episodes), live.close
 
@@ -125,7 +137,7 @@ def train_command(args: argparse.Namespace) -> None:
         args.seed, args.init_from, args.state_noise,
     )  # fmt: skip
     print(f"LeRobot checkpoint: {folder}")
-    print(f"  lerobot-eval --policy.path={folder} --env.type=<so101|aloha|metaworld>_pdvla")
+    print(f"  lerobot-eval --policy.path={folder} --env.type=<so101|aloha|metaworld|libero>_pdvla")
 
 
 def distill_command(args: argparse.Namespace) -> None:

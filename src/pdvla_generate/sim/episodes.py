@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ACTION", "ENV_STATE", "IMAGE_PREFIX", "STATE", "Episode", "observation_frame"]
+__all__ = ["ACTION", "ENV_STATE", "IMAGE_PREFIX", "STATE", "Episode", "expert_episode", "observation_frame"]
 
 ACTION = "action"
 STATE = "observation.state"
@@ -53,3 +53,18 @@ def observation_frame(obs: dict[str, Any]) -> dict[str, np.ndarray]:
     }
     frame.update({IMAGE_PREFIX + cam: img for cam, img in obs.get("pixels", {}).items()})
     return frame
+
+
+def expert_episode(env: Any, seed: int) -> Episode:
+    """An env's own scripted expert (``env.expert_label()``) from ``reset(seed)`` until it ends; the success is
+    the last step's ``info["is_success"]``. The Meta-World and LIBERO envs record their demonstrations so."""
+    obs, _ = env.reset(seed=seed)
+    episode = Episode(env.task_description, seed)
+    done = False
+    while not done:
+        action = env.expert_label()
+        episode.frames.append({**observation_frame(obs), ACTION: action})
+        obs, _, terminated, truncated, info = env.step(action)
+        episode.success = bool(info["is_success"])
+        done = terminated or truncated
+    return episode

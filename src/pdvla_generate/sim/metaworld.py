@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from .episodes import ACTION, Episode, observation_frame
+from .episodes import Episode, expert_episode
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -167,13 +167,4 @@ class TaskCycle:
 
 def collect_metaworld_episode(seed: int, env: MetaWorldTask) -> Episode:
     """metaworld's expert from reset ``seed`` until it succeeds or the episode ends."""
-    obs, _ = env.reset(seed=seed)
-    episode = Episode(env.task_description, seed)
-    done = False
-    while not done:
-        action = env.expert_label()
-        episode.frames.append({**observation_frame(obs), ACTION: action})
-        obs, _, terminated, truncated, info = env.step(action)
-        episode.success = bool(info["is_success"])
-        done = terminated or truncated
-    return episode
+    return expert_episode(env, seed)

@@ -44,7 +44,15 @@ def _metaworld() -> SimEnv:
     return SimEnv("metaworld", "pdvla/metaworld", 80, "sawyer", make, collect)
 
 
-ENVS: dict[str, Callable[[], SimEnv]] = {"so101": _so101, "aloha": _aloha, "metaworld": _metaworld}
+def _libero() -> SimEnv:
+    from . import libero
+
+    return SimEnv("libero", "pdvla/libero", 20, "panda", libero.make_libero_env, libero.collect_libero_episode)
+
+
+ENVS: dict[str, Callable[[], SimEnv]] = {
+    "so101": _so101, "aloha": _aloha, "metaworld": _metaworld, "libero": _libero,
+}  # fmt: skip
 
 
 def sim_env(name: str) -> SimEnv:

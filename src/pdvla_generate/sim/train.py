@@ -60,24 +60,27 @@ def train_policy(
         config, samples, out_dir, steps, lr, batch_size, seed=seed, weight_decay=weight_decay,
         warmup_steps=min(100, steps // 10), save_every=max(1, steps // 5), policy=start, state_noise=noise,
     )  # fmt: skip
-    return export_lerobot(result.policy, dataset, Path(out_dir) / "lerobot", state_noise=state_noise)
+    return export_lerobot(result.policy, datasets, Path(out_dir) / "lerobot", state_noise=state_noise)
 
 
-def pdvla_config(dataset: Any, **config: Any) -> Any:
-    """The ``PDVLAConfig`` of a policy for a LeRobotDataset's features and tasks (``config``: its other fields)."""
+def pdvla_config(datasets: Any, **config: Any) -> Any:
+    """The ``PDVLAConfig`` of a policy for LeRobotDatasets' features (the first's) and tasks (all of theirs, in
+    order: datasets recorded apart may hold different tasks); ``config``: its other fields."""
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
     from ..lerobot.configuration_pdvla import PDVLAConfig
 
-    features = dataset_to_policy_features(dataset.meta.features)
+    datasets = datasets if isinstance(datasets, (list, tuple)) else [datasets]
+    features = dataset_to_policy_features(datasets[0].meta.features)
     outputs = {k: f for k, f in features.items() if k == "action"}
     inputs = {k: f for k, f in features.items() if k != "action"}
-    tasks = [str(t) for t in dataset.meta.tasks.index]
+    tasks = list(dict.fromkeys(str(t) for d in datasets for t in d.meta.tasks.index))
     return PDVLAConfig(input_features=inputs, output_features=outputs, tasks=tasks, device="cpu", **config)
 
 
 def export_lerobot(vla: Any, dataset: Any, folder: str | Path, **config: Any) -> Path:
-    """A LeRobot ``pdvla`` checkpoint of a trained ``VLAPolicy`` (written to a temp folder, then renamed)."""
+    """A LeRobot ``pdvla`` checkpoint of a trained ``VLAPolicy`` (written to a temp folder, then renamed);
+    ``dataset``: the LeRobotDataset(s) it was trained on."""
     from ..io import atomic_directory
     from ..lerobot.modeling_pdvla import PDVLAPolicy
     from ..lerobot.processor_pdvla import make_pdvla_pre_post_processors
