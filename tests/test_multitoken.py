@@ -54,7 +54,10 @@ def assert_equal_outputs(ar, jac) -> None:
     for step in range(len(ar.scores)):
         for name in ("scores", "logits"):
             a, j = getattr(ar, name)[step], getattr(jac, name)[step]
-            torch.testing.assert_close(j, a, rtol=1e-4, atol=1e-4, msg=f"{name} of step {step}")
+            # float32 rounding of a window's matmuls grows with the logits' scale (1.4e-4 seen on a 13.5 scale
+            # on an AMD EPYC); a wrong position or a stale cache entry moves them by far more
+            atol = 1e-4 * max(1.0, float(a.abs().max()) / 5)
+            torch.testing.assert_close(j, a, rtol=1e-4, atol=atol, msg=f"{name} of step {step}")
 
 
 def assert_commits(jac, expected: list[int]) -> None:
