@@ -268,6 +268,45 @@ def test_lerobot_rollout_sync_drives_the_robot_alike_with_ar_and_jacobi(tmp_path
     assert digests["AR_other_seed"] != digests["AR"]  # negative control: the digest sees the trajectory
 
 
+def test_lerobot_rollout_starts_each_episode_from_its_own_observation(tmp_path):
+    """The sim robot starts its next episode by itself; the rollout must then drop the rest of the last chunk
+    (7 ticks: 3 of its 5 actions are left), so the second episode applies a fresh start's actions."""
+    for name, options in (("two", {"episodes": 2}), ("fresh", {"seed": 8})):
+        _run(_module("rollout", *_robot_args(tmp_path / name, episode_ticks=7, **options), f"--policy.path={POLICY}",
+                     *ROLLOUT), tmp_path / f"{name}.log")  # fmt: skip
+    first, second = _episodes(tmp_path / "two")
+    (fresh,) = _episodes(tmp_path / "fresh")
+    assert second["seed"] == fresh["seed"] == 8
+    assert second["action_digest"] == fresh["action_digest"] != first["action_digest"]
+    assert json.loads((tmp_path / "two" / "rollout.json").read_text())["chunks"] == 4
+
+
+def test_rtc_queue_skips_only_the_actions_that_ran_while_a_chunk_was_decoded():
+    """LeRobot 0.6.1's RTC queue skips a chunk's first ``real_delay`` actions even when none ran meanwhile (the
+    queue was empty): a chunk slower to decode than it lasts was dropped whole. Patched, it keeps what did not run."""
+    from lerobot.policies.rtc.action_queue import ActionQueue
+    from lerobot.policies.rtc.configuration_rtc import RTCConfig
+
+    from pdvla_generate.deploy.rollout import clamp_rtc_delay
+
+    chunk = torch.arange(10.0).reshape(5, 2)
+
+    def merged(consumed: int) -> list[float]:
+        queue = ActionQueue(RTCConfig(enabled=True))
+        queue.merge(chunk, chunk, real_delay=0, action_index_before_inference=0)
+        before = queue.get_action_index()
+        for _ in range(consumed):
+            queue.get()
+        queue.merge(chunk + 100, chunk + 100, real_delay=7, action_index_before_inference=before)  # 7 ticks
+        return [] if queue.queue is None else queue.queue[:, 0].tolist()
+
+    assert merged(0) == [] and merged(3) == []  # LeRobot 0.6.1: the whole chunk skipped, however few ran
+    clamp_rtc_delay()
+    clamp_rtc_delay()  # once is enough; twice changes nothing
+    assert merged(0) == [100.0, 102.0, 104.0, 106.0, 108.0]  # nothing ran: nothing skipped
+    assert merged(3) == [106.0, 108.0]  # three ran while it was decoded
+
+
 def test_lerobot_rollout_rtc_decodes_with_jacobi_in_its_background_thread(tmp_path):
     record_dir = tmp_path / "rtc"
     overrides = [f"--policy.{key}={value}" for key, value in DECODERS["Jacobi"].items()]
@@ -318,6 +357,45 @@ def test_async_pair_serves_pdvla_with_jacobi(tmp_path):
     log = server.text()
     assert f"on {DEFAULT_HOST}:{server.port}" in log
     assert "serving PDVLAPolicy with jacobi (init=warm_start, refine=ngram) decoding" in log
+
+
+def test_async_pair_runs_every_action_of_each_chunk_on_its_tick(tmp_path):
+    """With the client asking only when its queue is empty (threshold 0) and the robot stepping once per action,
+    the async pair must apply exactly the sync rollout's actions: each chunk from its first action on, the tick
+    after its observation. LeRobot's numbering (``--lerobot_timing=true``, the negative control) gives a chunk
+    the timestep of the action the robot had just run, so the client drops every chunk's first action."""
+    digests = {}
+    sync_dir = tmp_path / "sync"
+    _run(_module("rollout", *_robot_args(sync_dir, episode_ticks=16), f"--policy.path={POLICY}", *ROLLOUT),
+         tmp_path / "sync.log")  # fmt: skip
+    digests["sync"] = _episodes(sync_dir)[0]["action_digest"]
+    for name, extra in (("ours", []), ("lerobot", ["--lerobot_timing=true"])):
+        record_dir = tmp_path / name
+        with Server(tmp_path / f"{name}_server.log", command=[*_module("server"), *extra]) as server:
+            _run([*_client(server, record_dir, episode_ticks=16), "--chunk_size_threshold=0"],
+                 tmp_path / f"{name}_client.log")  # fmt: skip
+        (episode,) = _episodes(record_dir)
+        assert episode["ticks"] == 16
+        digests[name] = episode["action_digest"]
+    assert "LeRobot timing" in (tmp_path / "lerobot_server.log").read_text()
+    assert digests["ours"] == digests["sync"]
+    assert digests["lerobot"] != digests["sync"]
+
+
+def test_client_starts_each_episode_from_its_own_observation(tmp_path):
+    """Two short episodes through the async pair, then the second's seed alone: the second episode must apply
+    the actions of a fresh start, so the chunk left in the queue when the first ended is dropped and a new
+    one is decoded from the new scene (without that, 3 of the 5 actions of the first episode's second chunk
+    would run in the second episode and only 3 chunks would be decoded)."""
+    with Server(tmp_path / "server.log", "AR") as server:
+        for name, options in (("two", {"episodes": 2}), ("fresh", {"seed": 8})):
+            _run([*_client(server, tmp_path / name, episode_ticks=7, **options), "--chunk_size_threshold=0"],
+                 tmp_path / f"{name}.log")  # fmt: skip
+    first, second = _episodes(tmp_path / "two")
+    (fresh,) = _episodes(tmp_path / "fresh")
+    assert first["ticks"] == second["ticks"] == 7 and second["seed"] == fresh["seed"] == 8
+    assert second["action_digest"] == fresh["action_digest"] != first["action_digest"]
+    assert json.loads((tmp_path / "two" / "client.json").read_text())["chunks"] == 4
 
 
 @pytest.fixture(scope="module")
@@ -427,7 +505,7 @@ def test_malformed_observation_gets_a_clear_error_and_the_server_keeps_serving(t
         _send(stub, pickle.dumps(TimedObservation(time.time(), 2, observation, must_go=True)))
         chunk = stub.GetActions(services_pb2.Empty(), timeout=60)
         actions = pickle.loads(chunk.data)  # nosec: our own server on loopback
-        assert len(actions) == 5 and actions[0].get_timestep() == 2
+        assert len(actions) == 5 and actions[0].get_timestep() == 3  # from the tick after observation #2's
         assert server.process.poll() is None
 
 
@@ -507,6 +585,33 @@ def test_server_refuses_payloads_that_run_code_and_checkpoints_outside_its_folde
     assert "serving PDVLAPolicy with autoregressive decoding" in log
 
 
+def test_server_with_a_token_refuses_calls_without_it_and_serves_a_client_that_has_it(tmp_path):
+    from pdvla_generate.deploy.token import TOKEN_ENV, token_from_env, with_token
+
+    token = "s3cret-token-0123456789"
+    env = {**ENV, TOKEN_ENV: token}
+    server = Server(tmp_path / "server.log", "AR", env=env)
+    with server:
+        for sent in (None, "wrong-token-0123456789"):  # no token, then a wrong one: refused before any handler
+            with grpc.insecure_channel(f"127.0.0.1:{server.port}") as channel:
+                stub = services_pb2_grpc.AsyncInferenceStub(with_token(channel, sent))
+                with pytest.raises(grpc.RpcError) as refused:
+                    stub.Ready(services_pb2.Empty(), timeout=30)
+                assert refused.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        record_dir = tmp_path / "run"
+        with open(tmp_path / "client.log", "w") as log:  # the client reads the same variable and gets served
+            done = subprocess.run(_client(server, record_dir, episode_ticks=10), stdout=log, stderr=subprocess.STDOUT,
+                                  env=env, timeout=300, cwd=tmp_path)  # fmt: skip
+        assert done.returncode == 0, (tmp_path / "client.log").read_text()[-3000:]
+        assert _episodes(record_dir)[0]["ticks"] == 10
+        assert server.process.poll() is None
+    log = server.text()
+    assert log.count("no valid PDVLA_DEPLOY_TOKEN token") == 2 and "calls must carry the token" in log
+    with pytest.raises(SystemExit, match="use at least 16"):
+        token_from_env({TOKEN_ENV: "short"})
+    assert token_from_env({}) is None
+
+
 def test_observation_problems_names_each_fault():
     features = {"observation.state": {"dtype": "float32", "shape": (2,), "names": ["a.pos", "b.pos"]},
                 "observation.images.top": {"dtype": "image", "shape": (4, 4, 3), "names": None}}  # fmt: skip
@@ -553,3 +658,25 @@ def test_deploy_bench_writes_its_records_from_real_runs(tmp_path):
     other = subprocess.run([str(BIN / "pdvla"), "deploy", "bench", "--episode-ticks", "12", *args],
                            capture_output=True, text=True, timeout=120)  # fmt: skip
     assert other.returncode != 0 and "other ['episode_ticks']" in other.stderr
+
+
+def test_deploy_bench_fault_runs_keep_every_record(tmp_path):
+    """The bench's fault runs, for real: the server killed and restarted mid-episode, the client (and its robot)
+    killed mid-episode and started again with --robot.resume, and the pair through a 50 ms-each-way relay. Each
+    ends with every planned seed recorded once, in order, and the fault counted in the records."""
+    out, work = tmp_path / "out", tmp_path / "work"
+    _run([str(BIN / "pdvla"), "deploy", "bench", "--modes", "", "--faults", "server_restart,client_kill,slow_network",
+          "--seeds", "3", "--fault-seeds", "3", "--episode-ticks", "20", "--out", str(out), "--work-dir", str(work),
+          "--name", "faults"], tmp_path / "bench.log", timeout=900)  # fmt: skip
+    report = json.loads((out / "faults.json").read_text())
+    rows = {row["fault"]: row for row in report["faults"]}
+    assert set(rows) == {"server_restart", "client_kill", "slow_network"} and report["summary"] == []
+    for run in report["runs"]:
+        assert [e["seed"] for e in run["episodes"]] == [9000, 9001, 9002]
+        assert all(e["ticks"] == 20 for e in run["episodes"])
+    # the robot held still while the server was away (these episodes are too short to see it come back: the
+    # reconnection itself is test_client_reconnects_after_the_server_restarts_mid_episode)
+    assert rows["server_restart"]["stall_fraction"] > 0.2
+    assert rows["client_kill"]["episodes_kept"] == 1 and rows["client_kill"]["client_starts"] == 2
+    assert rows["slow_network"]["latency_ms_p50"] > 100  # two 50 ms crossings on top of the decoding
+    assert "| client_kill | Jacobi | 3/3 |" in (out / "faults.md").read_text()

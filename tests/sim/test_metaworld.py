@@ -128,6 +128,22 @@ def test_suite_through_lerobot_eval_gives_ar_actions(tmp_path):
     assert records["jacobi"]["chunks"] == records["ar"]["chunks"] >= 1
     assert out.with_suffix(".md").exists() and out.with_suffix(".png").stat().st_size > 0
 
+    # a suite measured in parts: --append adds another task's records after the first's, and refuses a run
+    # that would pool another experiment into the same table
+    command = [str(BIN / "pdvla"), "bench", "suite", "--policy", str(checkpoint), "--tasks", "push-v3",
+               "--settings", "jacobi", "--lerobot-arg=--env.episode_length=12", "--out", str(out), "--no-progress",
+               "--append"]  # fmt: skip
+    done = subprocess.run([*command, "--episodes", "1"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    merged = json.loads(out.read_text())
+    assert [(r["task"], r["setting"]) for r in merged["records"]] == [
+        ("reach-v3", "ar"), ("reach-v3", "jacobi"), ("push-v3", "ar"), ("push-v3", "jacobi")
+    ]  # fmt: skip
+    assert merged["records"][:2] == report["records"] and merged["overall"][0]["tasks"] == 2
+    refused = subprocess.run([*command, "--episodes", "2"], capture_output=True, text=True, timeout=600)
+    assert refused.returncode != 0 and "measured with episodes_per_task=1" in refused.stderr
+    assert json.loads(out.read_text()) == merged  # the refused run wrote nothing
+
 
 def test_dagger_labels_are_the_experts():
     """``pdvla sim dagger --env metaworld``: executing every label (beta = 1) retraces the expert's own

@@ -4,7 +4,8 @@ Every (task, setting) is one run of the ``lerobot-eval`` command (LeRobot's env 
 rollout loop and scoring; our policy through its plugin), with ``--policy.call_log_path`` so the policy
 writes every chunk it decodes. The settings of a task run back to back in rotated order, on the same
 seeds; a setting's episode has AR's actions when every chunk's tokens, call by call, equal AR's.
-Results are written after every task, so an interrupted run keeps what it measured. ``--jobs 2`` runs two
+Results are written after every task, so an interrupted run keeps what it measured, and ``--append`` adds
+the tasks of a later run to the same record (a suite measured in parts). ``--jobs 2`` runs two
 tasks side by side, each ``lerobot-eval`` on one core (torch and Mesa's software renderer one thread each):
 for suites whose simulator costs more than the policy (LIBERO).
 
@@ -172,9 +173,39 @@ def _record(task: str, setting: str, info: dict, rollouts: list, wall: float, n_
     }
 
 
-def run(args: argparse.Namespace, settings: dict[str, list[str]], tasks: Sequence[str]) -> list[dict[str, Any]]:
-    """Every task, every setting (rotated per task), each through one ``lerobot-eval``; written as it goes."""
-    records: list[dict[str, Any]] = []
+def previous_records(args: argparse.Namespace, settings: dict[str, list[str]], tasks: Sequence[str]) -> list[dict]:
+    """With ``--append``, the records already in ``--out`` for other tasks, once the runs are shown comparable.
+
+    A record measured with another policy, env, episode count, seed or set of settings would pool into a
+    table that mixes two experiments, so that is an error naming the field; the tasks being run again are
+    dropped (the new run replaces them).
+    """
+    if not args.append or not args.out.is_file():
+        return []
+    old = json.loads(args.out.read_text(encoding="utf-8"))
+    new = {"policy": display_path(args.policy), "env": args.env, "episodes_per_task": args.episodes, "seed": args.seed,
+           "lerobot_args": list(args.lerobot_arg)}  # fmt: skip
+    for key, value in new.items():
+        if old.get(key) != value:
+            raise ValueError(f"--append: {args.out} was measured with {key}={old.get(key)!r}, this run has "
+                             f"{value!r}; give another --out or the same {key}")  # fmt: skip
+    kept = [r for r in old["records"] if r["task"] not in tasks]
+    have = {r["setting"] for r in kept}
+    if kept and have != set(settings):
+        raise ValueError(f"--append: {args.out} holds settings {sorted(have)}, this run {sorted(settings)}; "
+                         "give the same --settings and --horizons")  # fmt: skip
+    return kept
+
+
+def run(
+    args: argparse.Namespace, settings: dict[str, list[str]], tasks: Sequence[str], records: list[dict] | None = None
+) -> list[dict[str, Any]]:
+    """Every task, every setting (rotated per task), each through one ``lerobot-eval``; written as it goes.
+
+    ``records`` are earlier tasks' (``--append``): they stay first, in their order.
+    """
+    records = list(records or [])
+    task_order = {task: i for i, task in enumerate(dict.fromkeys([r["task"] for r in records] + list(tasks)))}
     config = json.loads((args.policy / "config.json").read_text(encoding="utf-8"))
     names = list(settings)
     bar = tqdm(total=len(tasks) * len(names) * len(args.batch_sizes), desc="lerobot-eval", disable=args.no_progress)
@@ -199,7 +230,7 @@ def run(args: argparse.Namespace, settings: dict[str, list[str]], tasks: Sequenc
             for name in names:
                 same = same_episodes(tokens["ar"], tokens[name])
                 records.append({**found[name], "same_actions_as_ar": same, "all_same_as_ar": all(same)})
-            records.sort(key=lambda r: (r["batch_size"], tasks.index(r["task"]), names.index(r["setting"])))
+            records.sort(key=lambda r: (r["batch_size"], task_order[r["task"]], names.index(r["setting"])))
             write(args, records)
 
     for batch in args.batch_sizes:  # --jobs tasks at a time, each task's settings back to back
@@ -326,6 +357,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--jobs", type=int, default=1, help="tasks run side by side (one core each: at most the cores)")
     p.add_argument("--lerobot-arg", action="append", default=[], help="passed on to lerobot-eval (repeatable)")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/metaworld.json"))
+    p.add_argument("--append", action="store_true", help="keep the other tasks already recorded in --out (the same "
+                   "policy, env, episodes, seed and settings) and add this run's")  # fmt: skip
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if not (args.policy / "config.json").is_file():
@@ -341,8 +374,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         horizons = [int(h) for h in args.horizons.split(",") if h.strip()]
         settings = settings_for([s for s in args.settings.split(",") if s.strip()], horizons)
         tasks = expand_tasks(args.env, args.tasks)
+        earlier = previous_records(args, settings, tasks)
     except ValueError as err:
         raise SystemExit(f"pdvla bench suite: {err}") from err
-    records = run(args, settings, tasks)
+    records = run(args, settings, tasks, earlier)
     print(markdown(records))
     return records

@@ -1,13 +1,18 @@
 """LeRobot's async robot client, with a record of its latency and a way back after a server restart.
 
-The control loop, the observation streaming and the action queue are LeRobot's ``RobotClient``. This
-subclass changes what happens when the server goes away: the stock client keeps calling a server that,
-once restarted, has no policy loaded. Here the action thread notices the failure, says so, lets the
-queue run dry (the robot then holds still: a stall, on the sim robot) and re-sends its policy
-instructions once the server answers again, for up to ``reconnect_timeout_s``; past that it stops the
-robot and exits with an error. Each received chunk's latency (the observation's capture to the chunk's
-arrival, both on this machine's clock) goes to ``record_dir/client.json``, rewritten atomically. Action
-chunks are unpickled by the allow-list of :mod:`.payloads`, so a server cannot run code on the robot's side.
+The control loop, the observation streaming and the action queue are LeRobot's ``RobotClient``. This subclass
+changes what happens when the server goes away: the stock client keeps calling a server that, once restarted,
+has no policy loaded. Here the action thread notices the failure, says so, lets the queue run dry (the robot
+then holds still: a stall, on the sim robot) and re-sends its policy instructions once the server answers
+again, for up to ``reconnect_timeout_s``; past that it stops the robot and exits with an error. Two defaults
+differ from LeRobot's: overlapping chunks are joined by ``latest_only`` (the newest chunk, planned from the
+newest observation, replaces the queued actions; LeRobot's ``weighted_average`` mixes two plans made from
+different frames), and when the robot reports a new episode (the sim robot does) the queue is emptied and
+chunks decoded from the last episode's observations are dropped, so an episode starts from its own first
+observation. Each received chunk's latency (the observation's capture to the chunk's arrival, both on this
+machine's clock) goes to ``record_dir/client.json``, rewritten atomically after each chunk. Action chunks are
+unpickled by the allow-list of :mod:`.payloads`, so a server cannot run code on the robot's side. With
+``PDVLA_DEPLOY_TOKEN`` set, every call carries that shared secret (:mod:`.token`).
 
 Usage: ``pdvla deploy client --robot.type=pdvla_sim --policy_type=pdvla --pretrained_name_or_path=...``
 (every ``RobotClientConfig`` argument, plus ``--record_dir`` and ``--reconnect_timeout_s``).
@@ -15,6 +20,7 @@ Usage: ``pdvla deploy client --robot.type=pdvla_sim --policy_type=pdvla --pretra
 
 from __future__ import annotations
 
+import json
 import logging
 import pickle  # nosec: only to send this client's own policy spec
 import sys
@@ -30,21 +36,44 @@ from lerobot.async_inference.robot_client import RobotClient
 
 from ..io import atomic_write_json
 from .payloads import safe_loads
+from .token import token_from_env, with_token
 
 __all__ = ["PDVLAClientConfig", "RecordingClient", "main"]
 
 
 @dataclass
 class PDVLAClientConfig(RobotClientConfig):
+    aggregate_fn_name: str = "latest_only"  # LeRobot's default: weighted_average
     record_dir: Path | None = None
     reconnect_timeout_s: float = 60.0
 
 
 class RecordingClient(RobotClient):
     def __init__(self, config: PDVLAClientConfig) -> None:
+        from lerobot.transport import services_pb2_grpc
+
         super().__init__(config)
-        self.record: dict[str, Any] = {"latency_s": [], "chunks": 0, "outages": [], "gave_up": False}
+        self.channel = with_token(self.channel, token_from_env())  # PDVLA_DEPLOY_TOKEN, when the server wants one
+        self.stub = services_pb2_grpc.AsyncInferenceStub(self.channel)
+        self.record: dict[str, Any] = {"latency_s": [], "chunks": 0, "outages": [], "gave_up": False,
+                                       "stale_chunks": 0, "starts": 1}  # fmt: skip
+        earlier = None if config.record_dir is None else Path(config.record_dir) / "client.json"
+        if getattr(config.robot, "resume", False) and earlier is not None and earlier.exists():
+            self.record = {**self.record, **json.loads(earlier.read_text())}  # a killed client's record goes on
+            self.record["starts"] += 1
         self._record_lock = threading.Lock()
+        self._episodes_seen = len(getattr(self.robot, "episodes", ()))
+        self._episode_started = 0.0  # time.time(): chunks from observations before it are the last episode's
+
+    def _start_of_episode(self) -> None:
+        """A new episode on the robot: no action planned for the last one may run in it."""
+        episodes = len(getattr(self.robot, "episodes", ()))
+        if episodes == self._episodes_seen:
+            return
+        self._episodes_seen, self._episode_started = episodes, time.time()
+        with self.action_queue_lock:
+            self.action_queue = type(self.action_queue)()
+        self.must_go.set()
 
     def save(self) -> None:
         if self.config.record_dir is not None:
@@ -98,6 +127,12 @@ class RecordingClient(RobotClient):
             return None
         return super().control_loop_observation(task, verbose)
 
+    def control_loop_action(self, verbose: bool = False) -> Any:
+        """LeRobot's, then a look at whether that action ended the robot's episode."""
+        performed = super().control_loop_action(verbose)
+        self._start_of_episode()
+        return performed
+
     def receive_actions(self, verbose: bool = False) -> None:
         """LeRobot's action thread, plus the latency record and the reconnection."""
         import grpc
@@ -120,14 +155,16 @@ class RecordingClient(RobotClient):
                 continue
             if not timed_actions:
                 continue
+            if timed_actions[0].get_timestamp() < self._episode_started:  # decoded from the last episode
+                self.record["stale_chunks"] += 1
+                continue
             self.action_chunk_size = max(self.action_chunk_size, len(timed_actions))
             self._aggregate_action_queues(timed_actions, self.config.aggregate_fn)
             self.must_go.set()
             with self._record_lock:
                 self.record["latency_s"].append(arrived - timed_actions[0].get_timestamp())
                 self.record["chunks"] += 1
-            if self.record["chunks"] % 25 == 0:
-                self.save()
+            self.save()  # every chunk: a killed client loses none of its record
 
 
 def run(config: PDVLAClientConfig) -> int:

@@ -24,17 +24,18 @@ __all__ = ["PDVLASimRobotConfig"]
 class PDVLASimRobotConfig(RobotConfig):
     """One simulated robot, running ``episodes`` episodes with seeds ``seed``, ``seed + 1``, ...
 
-    ``realtime`` paces the simulation by the wall clock at the task's control rate (SO-101 10 Hz, ALOHA
-    50 Hz): a control tick that passes without an action holds the robot still and is counted as a
-    stall, as a real arm would wait. ``realtime=false`` steps once per action, as fast as the caller
-    goes (tests). Each finished episode is added to ``record_dir/episodes.json`` (rewritten atomically),
-with a digest of the actions it applied: two runs that drove the robot alike have the same digest.
-    When ``stop_when_done``, the robot asks its own process to stop (SIGINT, as Ctrl-C would) after the
-    last episode, so ``lerobot-rollout`` and ``robot_client`` exit cleanly. The camera renders in its
-    own process (``camera.py``) when ``camera_process``, as a real camera runs beside the control loop,
-    and an observation holds its newest finished frame (``fresh_frames``: the frame of the newest state,
-    waiting for it; inline rendering always shows the newest state). On this CPU a SO-101 frame takes
-    ~90 ms, nearly a whole 10 Hz tick, so waiting for fresh frames cannot keep the rate.
+    ``realtime`` paces the simulation by the wall clock at the task's control rate (SO-101 10 Hz, ALOHA 50 Hz):
+    a control tick that passes without an action holds the robot still and is counted as a stall, as a real arm
+    would wait. ``realtime=false`` steps once per action, as fast as the caller goes (tests). Each finished
+    episode is added to ``record_dir/episodes.json`` (rewritten atomically), with a digest of the actions it
+    applied: two runs that drove the robot alike have the same digest. ``resume`` keeps the episodes a killed
+    run left there and starts at the seed after them (the episode it was killed in runs again from its start).
+    When ``stop_when_done``, the robot asks its own process to stop (SIGINT, as Ctrl-C would) after the last
+    episode, so ``lerobot-rollout`` and ``robot_client`` exit cleanly. The camera renders in its own process
+    (``camera.py``) when ``camera_process``, as a real camera runs beside the control loop, and an observation
+    holds its newest finished frame (``fresh_frames``: the frame of the newest state, waiting for it; inline
+    rendering always shows the newest state). On this CPU a SO-101 frame takes ~90 ms, nearly a whole 10 Hz
+    tick, so waiting for fresh frames cannot keep the rate.
     """
 
     sim: str = "so101"
@@ -46,6 +47,7 @@ with a digest of the actions it applied: two runs that drove the robot alike hav
     stop_when_done: bool = True
     camera_process: bool | None = None  # render in a camera process (default: when realtime) or inline
     fresh_frames: bool = False  # with the camera process: wait for the newest state's frame
+    resume: bool = False  # keep the episodes already in record_dir/episodes.json and go on at the next seed
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -6,6 +6,16 @@ sync engine that decoded a chunk (the policy's queue was empty), or around the R
 ``predict_action_chunk``. It writes ``<robot.record_dir>/rollout.json`` (atomically, every 25 chunks
 and at the end). Everything else, arguments included, is ``lerobot-rollout``'s.
 
+The sim robot starts its next episode by itself, and LeRobot's base strategy never hears of it: the
+policy would run the rest of the last episode's chunk in the new scene. So when the robot reports a new
+episode the probe resets the inference engine first (what LeRobot's episodic strategy does between
+episodes), and each episode starts from its own first observation, as in ``pdvla sim eval``.
+
+One fix to LeRobot 0.6.1's RTC queue (:func:`clamp_rtc_delay`): a new chunk skips the actions that ran while it
+was decoded, but 0.6.1 skips as many as the decoding took ticks even when fewer ran (none, when the queue
+was empty). A chunk that takes longer to decode than it lasts (5 actions at 50 Hz) was then dropped whole,
+every time, and the robot never moved. The fix skips only the actions that ran, as LeRobot's later releases do.
+
 Usage: ``pdvla deploy rollout --robot.type=pdvla_sim --robot.record_dir=... --policy.path=...``
 """
 
@@ -19,13 +29,30 @@ from typing import Any
 
 from ..io import atomic_write_json
 
-__all__ = ["LatencyProbe", "main"]
+__all__ = ["LatencyProbe", "clamp_rtc_delay", "main"]
 
 
 class LatencyProbe:
     def __init__(self, robot: Any, path: Path | None) -> None:
         self.robot, self.path = robot, path
         self.latency_s: list[float] = []
+        self.episodes_seen = self._episodes()
+
+    def _episodes(self) -> int:
+        return len(getattr(self.robot, "episodes", ()))
+
+    def new_episode(self) -> bool:
+        """Whether the robot finished an episode since the last call (a robot that reports none: never)."""
+        seen, self.episodes_seen = self.episodes_seen, self._episodes()
+        return seen != self.episodes_seen
+
+    def episode_resets(self, get_action: Callable, engine: Any) -> Callable:
+        def get_action_reset(obs_frame: Any) -> Any:
+            if self.new_episode():
+                engine.reset()
+            return get_action(obs_frame)
+
+        return get_action_reset
 
     def _note(self, started_at: float | None) -> None:
         if started_at is None:
@@ -70,7 +97,26 @@ class LatencyProbe:
             engine.get_action = probe.timed_sync(engine.get_action, policy)
         else:
             policy.predict_action_chunk = probe.timed_chunk(policy.predict_action_chunk)
+        engine.get_action = probe.episode_resets(engine.get_action, engine)
         return probe
+
+
+def clamp_rtc_delay() -> None:
+    """Patch LeRobot's RTC ``ActionQueue`` (once) so a merged chunk skips only the actions that ran meanwhile."""
+    from lerobot.policies.rtc.action_queue import ActionQueue
+
+    original = ActionQueue._check_and_resolve_delays
+    if getattr(original, "pdvla_clamped", False):
+        return
+
+    def ran_only(self: Any, real_delay: int, action_index_before_inference: int | None = None) -> int:
+        delay = original(self, real_delay, action_index_before_inference)
+        if action_index_before_inference is None:
+            return delay
+        return min(delay, max(0, self.last_index - action_index_before_inference))
+
+    ran_only.pdvla_clamped = True  # type: ignore[attr-defined]
+    ActionQueue._check_and_resolve_delays = ran_only
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -78,6 +124,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     from lerobot.utils.import_utils import register_third_party_plugins
 
     register_third_party_plugins()
+    clamp_rtc_delay()
     probes: list[LatencyProbe] = []
     build = lerobot_rollout.build_rollout_context
 

@@ -4,15 +4,22 @@
 ``lerobot.async_inference.constants.SUPPORTED_POLICIES``, and does not import LeRobot plugins. This
 launcher imports the installed plugins (which register ``pdvla`` and, with ``$PDVLA_PI0_FAST``, turn Jacobi
 on for pi0_fast), adds the two types to that list, and starts LeRobot's own server: same gRPC service,
-same arguments. Three differences:
+same arguments. Four differences:
 
 * what a client sends is unpickled by an allow-list unpickler (:mod:`.payloads`): a pickle naming anything
   but the types of a policy spec or an observation is refused, logged, and nothing it names runs. A policy
   spec may name only a checkpoint folder inside the directories given by ``--checkpoint_dir`` (repeatable;
   default: the shipped checkpoints). It still binds to 127.0.0.1 unless ``--host`` says otherwise: the gRPC
-  channel is neither encrypted nor authenticated, so anyone who reaches the port can drive the robot;
+  channel is neither encrypted nor authenticated, so anyone who reaches the port can drive the robot, unless
+  ``PDVLA_DEPLOY_TOKEN`` is set (:mod:`.token`: then every call without that shared secret is refused);
 * a warm-starting pdvla policy learns how many actions of its last chunk the robot ran (the
   observations' timesteps say), since the client asks for a chunk before its queue runs dry;
+* two of LeRobot's timing rules are changed (``--lerobot_timing=true`` restores both, for comparison):
+  a chunk's first action is numbered for the tick after the observation (LeRobot numbers it for the
+  tick of the action the robot had just run, so the client drops it as stale and runs every later
+  action one tick early), and observations are not skipped as "too similar" to the last one decoded
+  (LeRobot skips those within 1.0 in joint space, a degree-sized step: our sim robots' states are in
+  metres and radians, so it skipped nearly every observation not sent with an empty queue);
 * an observation that does not fit the features the client announced (a missing value, a wrong image
   shape, a non-finite number) is refused with an error that names what is wrong, and the server keeps
   serving; so is a payload that does not unpickle.
@@ -34,15 +41,18 @@ from typing import Any
 import numpy as np
 
 from .payloads import RefusedPayload, checkpoint_problem, safe_loads, safe_pickle_module
+from .token import TOKEN_ENV, TokenCheck, token_from_env
 
 __all__ = [
     "CHECKPOINT_DIR_OPTION",
+    "LEROBOT_TIMING_OPTION",
     "DECODER_OPTIONS",
     "DEFAULT_HOST",
     "EXTRA_POLICIES",
     "checkpoint_dirs",
     "decoder_overrides",
     "decoding_of",
+    "lerobot_timing",
     "main",
     "observation_problems",
     "serve",
@@ -88,6 +98,20 @@ def checkpoint_dirs(argv: Sequence[str]) -> tuple[list[Path], list[str]]:
     if missing:
         raise SystemExit(f"pdvla deploy serve: --checkpoint_dir {missing} is not a folder")
     return dirs, rest
+
+
+LEROBOT_TIMING_OPTION = "--lerobot_timing="
+
+
+def lerobot_timing(argv: Sequence[str]) -> tuple[bool, list[str]]:
+    """Split ``--lerobot_timing=true|false`` from the other arguments: true keeps LeRobot's own chunk
+    numbering and similarity filter (see the module's docstring), false (the default) ours."""
+    values = [a[len(LEROBOT_TIMING_OPTION) :] for a in argv if a.startswith(LEROBOT_TIMING_OPTION)]
+    rest = [a for a in argv if not a.startswith(LEROBOT_TIMING_OPTION)]
+    value = _value(values[-1]) if values else False
+    if not isinstance(value, bool):
+        raise SystemExit(f"pdvla deploy serve: --lerobot_timing takes true or false, not {values[-1]!r}")
+    return value, rest
 
 
 def _value(text: str) -> Any:
@@ -140,7 +164,7 @@ def decoding_of(policy: Any) -> str:
     return "its own"
 
 
-def _server_class(overrides: dict[str, Any], allowed: Sequence[Path] = ()) -> type:
+def _server_class(overrides: dict[str, Any], allowed: Sequence[Path] = (), stock_timing: bool = False) -> type:
     from lerobot.async_inference import policy_server
     from lerobot.async_inference.policy_server import PolicyServer
 
@@ -152,6 +176,21 @@ def _server_class(overrides: dict[str, Any], allowed: Sequence[Path] = ()) -> ty
 
         decoder = overrides
         checkpoint_dirs = list(allowed)
+        lerobot_timing = stock_timing
+
+        def _time_action_chunk(self, t_0: float, action_chunk: list, i_0: int) -> list:
+            """LeRobot's, with the first action numbered for the tick after the observation's: the
+            observation's timestep is the last action the robot ran, and the client drops every action
+            numbered at or before it. The timestamps still start at the observation's capture."""
+            return super()._time_action_chunk(t_0, action_chunk, i_0 if self.lerobot_timing else i_0 + 1)
+
+        def _obs_sanity_checks(self, obs: Any, previous_obs: Any) -> bool:
+            """LeRobot's checks, or (ours) only "this timestep was decoded already": a robot that moves
+            slowly still needs its newest observation decoded when the client asks."""
+            if self.lerobot_timing:
+                return super()._obs_sanity_checks(obs, previous_obs)
+            with self._predicted_timesteps_lock:
+                return obs.get_timestep() not in self._predicted_timesteps
 
         def _refuse(self, context: Any, message: str) -> None:
             import grpc
@@ -271,16 +310,20 @@ def serve(argv: Sequence[str]) -> None:
 
     overrides, argv = decoder_overrides(argv)
     allowed, argv = checkpoint_dirs(argv)
+    stock_timing, argv = lerobot_timing(argv)
     config = server_config(argv)
     allow_policies()
-    policy_server = _server_class(overrides, allowed)(config)
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+    policy_server = _server_class(overrides, allowed, stock_timing)(config)
+    token = token_from_env()
+    checks = [TokenCheck(token, policy_server.logger)] if token else []
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4), interceptors=checks)
     services_pb2_grpc.add_AsyncInferenceServicer_to_server(policy_server, server)
     if not server.add_insecure_port(f"{config.host}:{config.port}"):
         raise OSError(f"cannot bind {config.host}:{config.port}; is another server on that port?")
     server.start()
     policy_server.logger.info(f"PolicyServer (pdvla launcher) on {config.host}:{config.port}; checkpoints from "
-                              f"{', '.join(str(d) for d in allowed)}")
+                              f"{', '.join(str(d) for d in allowed)}; {'LeRobot' if stock_timing else 'our'} timing; "
+                              f"{'calls must carry the token' if token else f'no token ({TOKEN_ENV} unset)'}")
     try:
         server.wait_for_termination()
     except KeyboardInterrupt:

@@ -15,6 +15,7 @@ stall. The clock starts at the first action, so loading the policy is not counte
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import signal
 import time
@@ -79,6 +80,7 @@ class PDVLASimRobot(Robot):
 
     def connect(self, calibrate: bool = True) -> None:
         if self.env is None:
+            self.episodes = self._recorded_episodes() if self.config.resume else []
             self.env = self.spec.make_env()
             use_process = self.config.realtime if self.config.camera_process is None else self.config.camera_process
             self.camera = SimCamera(self.config.sim) if use_process else None
@@ -134,6 +136,21 @@ class PDVLASimRobot(Robot):
     @property
     def seed(self) -> int:
         return self.config.seed + len(self.episodes)
+
+    def _recorded_episodes(self) -> list[dict[str, Any]]:
+        """The episodes a killed run finished (``resume``): the next one starts at the seed after them."""
+        path = None if self.config.record_dir is None else self.config.record_dir / "episodes.json"
+        if path is None or not path.exists():
+            return []
+        record = json.loads(path.read_text())
+        first = record["episodes"][0]["seed"] if record["episodes"] else self.config.seed
+        if record.get("sim") != self.config.sim or first != self.config.seed:
+            raise ValueError(f"--robot.resume: {path} holds episodes of sim {record.get('sim')!r} from seed "
+                             f"{first}, not {self.config.sim!r} from {self.config.seed}; give another "
+                             "--robot.record_dir")  # fmt: skip
+        if self.config.episodes and len(record["episodes"]) >= self.config.episodes:
+            self.done = True
+        return list(record["episodes"])
 
     def _require_connected(self) -> None:
         if self.env is None:
