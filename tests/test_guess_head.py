@@ -297,3 +297,101 @@ def test_head_on_the_compiled_path() -> None:
     head = _memorise(_head(m), hidden, answer)
     ar, jac = ar_and_jacobi(m, batch, NEW, init=head, horizon=NEW, compile={"backend": "eager"})  # traced by dynamo
     assert same(ar, jac) and jac.jacobi.forward_passes == 1
+
+
+# ------------------------------------------------------------------------------------------------ #36: head ideas
+
+
+def _first_token_head(m, tokens: torch.LongTensor) -> GuessHead:
+    """A head that reads the first token and guesses from it alone: it copies the first answer's row for one
+    first token and the second answer's for the other (the hidden state is zeroed out of it)."""
+    hidden = m.get_output_embeddings().weight.shape[1]
+    vocab = m.get_output_embeddings().weight.shape[0]
+    config = GuessHeadConfig(hidden, tokens.shape[1], list(range(vocab)), kind="linear", first_token=True)
+    head = GuessHead(config).eval()
+    with torch.no_grad():
+        head.body = torch.nn.Identity()
+        head.out.weight.zero_()
+        head.out.bias.fill_(0.0)
+        head.first.weight.zero_()
+        for row in range(tokens.shape[0]):
+            head.first.weight[int(tokens[row, 0]), row] = 1.0  # the first token selects hidden unit `row`
+            scores = torch.full((tokens.shape[1], vocab), 0.0)
+            scores[torch.arange(tokens.shape[1]), tokens[row]] = 10.0
+            head.out.weight[:, row] = scores.flatten()
+    return head
+
+
+def test_first_token_head_reads_the_committed_first_token_and_keeps_greedy() -> None:
+    m = model("llama")
+    batch = inputs(m, seed=8, batch_size=2, padding=True)
+    hidden, answer = _answers(m, batch)
+    assert answer[0, 0] != answer[1, 0] and not torch.equal(answer[0], answer[1])  # two first tokens to tell apart
+    head = _first_token_head(m, answer)
+    with pytest.raises(GuessHeadError, match="first generated token"):
+        head.predict(hidden)
+    zero = torch.zeros_like(hidden)  # the guess comes from the first token alone
+    assert torch.equal(head.predict(zero, answer[:, 0]), answer)
+    assert torch.equal(head.predict(zero, answer[:, 0].flip(0)), answer.flip(0))  # negative control: it reads it
+    sequence = torch.cat([batch["input_ids"], answer[:, :1]], 1)  # the prefill's token is committed
+    guess = head.from_prefill(zero)(sequence, batch["input_ids"].shape[1], NEW - 1)
+    assert torch.equal(guess, answer[:, 1:])  # generated positions 1.., guessed from the committed first token
+    for per_row in (True, False):
+        ar, jac = ar_and_jacobi(m, batch, NEW, init=head, per_row=per_row, horizon=NEW)
+        assert same(ar, jac), per_row
+
+
+def test_first_token_head_round_trips(tmp_path: Path) -> None:
+    m = model("llama")
+    batch = inputs(m, seed=8, batch_size=2, padding=True)
+    hidden, answer = _answers(m, batch)
+    head = _first_token_head(m, answer)
+    head.body = torch.nn.LayerNorm(head.config.hidden_size)  # the saved layout is the linear kind's
+    head.save(tmp_path)
+    loaded = GuessHead.load(tmp_path)
+    assert loaded.config.first_token
+    assert torch.equal(loaded.predict(hidden, answer[:, 0]), head.predict(hidden, answer[:, 0]))
+
+
+def test_ordinal_targets() -> None:
+    from pdvla_generate.vla.train_guess_head import ordinal_targets
+
+    labels = torch.tensor([[0, 5, 9, 10]])  # bins 0..9, class 10 is the end token
+    plain = ordinal_targets(labels, bins=10, classes=11, sigma=0.0)
+    assert torch.equal(plain, torch.nn.functional.one_hot(labels, 11).float())
+    soft = ordinal_targets(labels, bins=10, classes=11, sigma=1.0)
+    torch.testing.assert_close(soft.sum(-1), torch.ones(1, 4))
+    assert torch.equal(soft.argmax(-1), labels)  # the right bin keeps the most mass
+    assert soft[0, 1, 4] == soft[0, 1, 6] > soft[0, 1, 3] > 0 and soft[0, 1, 10] == 0  # neighbours, symmetric
+    assert torch.equal(soft[0, 3], plain[0, 3])  # the end token stays one-hot
+
+
+def test_ordinal_and_first_token_training(tmp_path: Path) -> None:
+    """Both options train through train_guess_head; the ordinal loss puts wrong guesses nearer the right bin."""
+    m = model("llama")
+    generator = torch.Generator().manual_seed(0)
+    bins = 40
+    centre = torch.randint(5, 35, (200, 1), generator=generator)
+    hidden = torch.randn(200, m.config.hidden_size, generator=generator)
+    hidden[:, 0] = centre[:, 0].float() / bins  # the bin is readable from one feature, roughly
+    tokens = 100 + (centre + torch.randint(-3, 4, (200, 4), generator=generator)).clamp(0, bins - 1)
+
+    class Policy:
+        model = m
+        action_tokenizer = type("T", (), {"action_token_ids": list(range(100, 100 + bins))})()
+        chunk_format = type("F", (), {"end_token_id": 100 + bins})()
+
+    targets = GuessTargets(hidden, tokens, torch.arange(200) // 10)
+    options = dict(kind="mlp", width=32, batch_size=32, progress=False, resume=False, dropout=0.0)
+    plain = train_guess_head(Policy, targets, tmp_path / "plain", 150, **options).head
+    ordinal = train_guess_head(Policy, targets, tmp_path / "ordinal", 150, ordinal=3.0, **options).head
+    first = train_guess_head(Policy, targets, tmp_path / "first", 150, first_token=True, **options)
+    assert first.head.config.first_token and first.train_metrics["token_accuracy"] > 0
+    assert ordinal.config.training["ordinal"] == 3.0
+
+    def distance(head: GuessHead) -> float:
+        return (head.predict(hidden) - tokens).abs().float().mean().item()
+
+    assert distance(ordinal) < distance(plain)
+    with pytest.raises(ValueError, match="another configuration, loss"):  # a resumed run cannot switch its loss
+        train_guess_head(Policy, targets, tmp_path / "ordinal", 200, **{**options, "resume": True})

@@ -55,6 +55,7 @@ class GuessHeadConfig:
     layers: int = 2
     heads: int = 4
     dropout: float = 0.1
+    first_token: bool = False  # also read the first generated token, which the prefill gives exactly
     base_model: str | None = None  # model_fingerprint of the model whose greedy chunks it learnt
     training: dict[str, Any] = field(default_factory=dict)  # how it was trained (steps, accuracy, seconds)
 
@@ -118,6 +119,9 @@ class GuessHead(nn.Module):
         self.config = config
         length, classes = config.length, len(config.token_ids)
         self.register_buffer("token_ids", torch.tensor(config.token_ids, dtype=torch.long), persistent=False)
+        if config.first_token:  # one more class for a first token outside the candidates; starts as a no-op
+            self.first = nn.Embedding(classes + 1, config.hidden_size)
+            nn.init.zeros_(self.first.weight)
         if config.kind == "linear":
             self.body: nn.Module = nn.LayerNorm(config.hidden_size)
             self.out = nn.Linear(config.hidden_size, length * classes)
@@ -133,28 +137,43 @@ class GuessHead(nn.Module):
             self.body = _Decoder(config)
             self.out = nn.Linear(config.width, classes)
 
-    def forward(self, hidden: torch.Tensor) -> torch.Tensor:
-        """Logits ``[batch, length, len(token_ids)]`` for hidden states ``[batch, hidden_size]``."""
+    def forward(self, hidden: torch.Tensor, first: torch.LongTensor | None = None) -> torch.Tensor:
+        """Logits ``[batch, length, len(token_ids)]`` for hidden states ``[batch, hidden_size]``.
+
+        ``first``: the first generated token ids ``[batch]``, which a ``first_token`` head also reads.
+        """
         if hidden.dim() != 2 or hidden.shape[1] != self.config.hidden_size:
             raise GuessHeadError(
                 f"the guess head reads hidden states [batch, {self.config.hidden_size}], got {tuple(hidden.shape)}: "
                 "it was trained on a model with another hidden size"
             )
         weight = self.out.weight
-        logits = self.out(self.body(hidden.to(device=weight.device, dtype=weight.dtype)))
+        hidden = hidden.to(device=weight.device, dtype=weight.dtype)
+        if self.config.first_token:
+            if first is None:
+                raise GuessHeadError("this guess head reads the first generated token too: pass first=")
+            hidden = hidden + self.first(self.classes(first.to(weight.device)))
+        logits = self.out(self.body(hidden))
         return logits.view(hidden.shape[0], self.config.length, len(self.config.token_ids))
 
+    def classes(self, tokens: torch.LongTensor) -> torch.LongTensor:
+        """Candidate indices of token ids; an id that is not a candidate maps to ``len(token_ids)``."""
+        match = tokens.long()[..., None] == self.token_ids
+        return torch.where(match.any(-1), match.long().argmax(-1), len(self.config.token_ids))
+
     @torch.no_grad()
-    def predict(self, hidden: torch.Tensor) -> torch.LongTensor:
+    def predict(self, hidden: torch.Tensor, first: torch.LongTensor | None = None) -> torch.LongTensor:
         """Token ids ``[batch, length]``: the most likely candidate at every position."""
         was_training = self.training
         self.eval()
-        ids = self.token_ids[self.forward(hidden).argmax(-1)]
+        ids = self.token_ids[self.forward(hidden, first).argmax(-1)]
         self.train(was_training)
         return ids
 
     def from_prefill(self, hidden: torch.Tensor) -> InitialGuess:
         """The ``guesses.PrefillGuess`` interface: Jacobi's guess per generated position."""
+        if self.config.first_token:
+            return HeadWithWarmStart(self, None, 0).from_prefill(hidden)
         return WarmStartGuess(self.predict(hidden).to(hidden.device))
 
     def with_warm_start(self, tokens: torch.LongTensor | None, overlap: int) -> HeadWithWarmStart:
@@ -247,9 +266,28 @@ class HeadWithWarmStart:
         self.head, self.tokens, self.overlap = head, tokens, overlap
 
     def from_prefill(self, hidden: torch.Tensor) -> InitialGuess:
-        guesses = self.head.predict(hidden).to(hidden.device)
+        return _HeadGuess(self, hidden)
+
+    def guesses(self, hidden: torch.Tensor, first: torch.LongTensor | None) -> torch.LongTensor:
+        guesses = self.head.predict(hidden, first).to(hidden.device)
         if self.tokens is not None and self.overlap:
             tokens = self.tokens.to(hidden.device).long()
             width = min(self.overlap, tokens.shape[-1], guesses.shape[1])
             guesses[:, :width] = tokens[..., :width]
-        return WarmStartGuess(guesses)
+        return guesses
+
+
+class _HeadGuess:
+    """The head's guesses, made when the first block is guessed: by then the prefill's token is committed,
+    which a ``first_token`` head reads (``sequence[:, prompt_length]``)."""
+
+    def __init__(self, source: HeadWithWarmStart, hidden: torch.Tensor) -> None:
+        self.source, self.hidden = source, hidden
+        self.made: WarmStartGuess | None = None
+
+    def __call__(self, sequence: torch.LongTensor, prompt_length: int, n: int) -> torch.LongTensor:
+        if self.made is None:
+            wants = self.source.head.config.first_token and sequence.shape[1] > prompt_length
+            first = sequence[:, prompt_length] if wants else None
+            self.made = WarmStartGuess(self.source.guesses(self.hidden, first))
+        return self.made(sequence, prompt_length, n)

@@ -8,6 +8,7 @@
 - ``pdvla bench eval`` (:mod:`.eval_batches`): the closed loop at ``lerobot-eval --eval.batch_size=N``;
 - ``pdvla bench suite`` (:mod:`.suite`): a standard multi-task suite (Meta-World) through ``lerobot-eval`` itself;
 - ``pdvla bench precision`` (:mod:`.precision`): bf16 against fp32 in closed loop (flip rate, success);
+- ``pdvla bench approximate`` (:mod:`.approximate`): the approximate rules' trade against exact AR, same seeds;
 - ``pdvla bench model`` (:mod:`.generic`): any causal LM folder or tiny built-in model on synthetic prompts.
 """
 
@@ -30,6 +31,7 @@ SUBCOMMANDS = {
     "eval": "the closed loop at lerobot-eval --eval.batch_size=N (eval_policy): AR against Jacobi (needs .venv-sim)",
     "suite": "a multi-task suite (Meta-World MT10) through lerobot-eval itself: AR against Jacobi (needs .venv-sim)",
     "precision": "bf16 against fp32 in closed loop: success and how often Jacobi's chunk leaves AR's (needs .venv-sim)",
+    "approximate": "relaxed acceptance and early exit against exact AR on the same seeds (reads sim eval runs)",
     "gpu": "the one-shot accelerator benchmark (benchmarks/gpu.sh): four decoders per dtype, 7B pass cost",
 }
 
@@ -62,6 +64,8 @@ def main(argv: Sequence[str] | None = None) -> object:
         from .suite import main as run
     elif command == "precision":
         from .precision import main as run
+    elif command == "approximate":
+        from .approximate import main as run
     elif command == "gpu":
         from .gpu import main as run
     else:

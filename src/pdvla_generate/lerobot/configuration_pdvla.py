@@ -20,7 +20,7 @@ from ..vla.configuration_vla import VLAConfig
 __all__ = ["INITS", "REFINERS", "PDVLAConfig"]
 
 INITS = ("random", "pad", "repeat", "warm_start", "warm_start_extrapolate", "head", "head_warm_start")
-REFINERS = ("none", "ngram")
+REFINERS = ("none", "ngram", "recycle")
 
 
 @PreTrainedConfig.register_subclass("pdvla")
@@ -41,7 +41,8 @@ class PDVLAConfig(PreTrainedConfig):
     beside the checkpoint as ``guess_head.json`` + ``guess_head.safetensors`` by ``pdvla sim
     train-guess``), "head_warm_start" (the previous chunk's unexecuted steps, the head after them).
     refine: "ngram" keeps a pool of the chunks the policy decoded (kept across episodes) and guesses the
-    open tokens between Jacobi passes from it (``guesses.NgramPool``); "none" keeps Jacobi's own.
+    open tokens between Jacobi passes from it (``guesses.NgramPool``); "recycle" also pools every pass's
+    outputs, the rejected ones included (rejection recycling, Jacobi Forcing); "none" keeps Jacobi's own.
     compile: decode on a static cache with a compiled forward: Jacobi's fixed-shape passes
     (``pdvla_generate.static``), or transformers' compiled static-cache recipe for "autoregressive".
     float32_logits: compute the LM head in float32 for every decoding (``precision.float32_logits``): a

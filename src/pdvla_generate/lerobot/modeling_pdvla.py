@@ -107,7 +107,7 @@ class PDVLAPolicy(PreTrainedPolicy):
 
     @property
     def ngram_pool(self) -> NgramPool | None:
-        """The n-gram memory of ``refine="ngram"`` (None until a chunk is decoded with it)."""
+        """The n-gram memory of ``refine="ngram"`` / ``"recycle"`` (None until a chunk is decoded with it)."""
         return getattr(self, "_pool", None)
 
     @ngram_pool.setter
@@ -115,10 +115,11 @@ class PDVLAPolicy(PreTrainedPolicy):
         self._pool = pool
 
     def _refiner(self) -> NgramPool | None:
-        if self.config.refine != "ngram" or self.config.decoding != "jacobi":
+        if self.config.refine == "none" or self.config.decoding != "jacobi":
             return None
-        if getattr(self, "_pool", None) is None:
-            self._pool = NgramPool()
+        recycle = self.config.refine == "recycle"  # rejection recycling: every pass's outputs join the pool
+        if getattr(self, "_pool", None) is None or self._pool.trajectories != recycle:
+            self._pool = NgramPool(trajectories=recycle)
         return self._pool
 
     def _samples(self, batch: Mapping[str, Any], actions: Tensor | None = None) -> list[VLASample]:

@@ -158,34 +158,51 @@ def train_guess_command(args: argparse.Namespace) -> None:
     """Train a guess head on the frozen policy's own greedy chunks and save it beside the policy."""
     from ..guess_head import KINDS, model_fingerprint
     from ..io import atomic_write_json, atomic_write_text
-    from ..vla.train_guess_head import cached_targets, fit_guess_head, kinds_table
+    from ..vla.train_guess_head import GuessTargets, cached_targets, collect_targets, fit_guess_head, kinds_table
     from .record import lerobot_frames, load_lerobot_dataset
 
     kinds = [k for k in args.kinds.split(",") if k]
     unknown = [k for k in kinds if k not in KINDS]
     if not kinds or unknown:
         raise SystemExit(f"--kinds {args.kinds!r}: give one or more of {', '.join(KINDS)}, comma-separated")
+    if not args.dataset and not args.rollouts:
+        raise SystemExit("pdvla sim train-guess needs observations: --dataset ROOT (repeatable), --rollouts N, or both")
     vla, state_keys, camera_keys = load_vla(args.policy)
-    samples, groups = [], []
-    for index, root in enumerate(args.dataset):
-        dataset = load_lerobot_dataset(root)
-        frames = lerobot_frames(dataset, vla.config.chunk_size, state_keys, camera_keys, every=args.every)
-        for episode, _, sample in frames:
-            samples.append(sample)
-            groups.append(index * 1_000_000 + episode)
-    if not samples:
-        raise SystemExit(f"--dataset {args.dataset} gave no frames")
     work = args.work_dir or Path("outputs") / "train_guess" / Path(args.policy).name
-    key = {"base_model": model_fingerprint(vla.model), "datasets": [display_path(d) for d in args.dataset],
-           "every": args.every, "labels": "greedy under the action grammar"}  # fmt: skip
-    targets = cached_targets(vla, samples, groups, work / "targets.safetensors", key)
+    fingerprint = model_fingerprint(vla.model)
+    parts, datasets = [], [display_path(d) for d in args.dataset or []]
+    if args.dataset:
+        samples, groups = [], []
+        for index, root in enumerate(args.dataset):
+            dataset = load_lerobot_dataset(root)
+            frames = lerobot_frames(dataset, vla.config.chunk_size, state_keys, camera_keys, every=args.every)
+            for episode, _, sample in frames:
+                samples.append(sample)
+                groups.append(index * 1_000_000 + episode)
+        if not samples:
+            raise SystemExit(f"--dataset {args.dataset} gave no frames")
+        key = {"base_model": fingerprint, "datasets": datasets, "every": args.every,
+               "labels": "greedy under the action grammar"}  # fmt: skip
+        parts.append(cached_targets(work / "targets.safetensors", key, lambda: collect_targets(vla, samples, groups)))
+    if args.rollouts:
+        from .guess_rollouts import DRIVER, rollout_targets
+
+        seeds = range(args.first_seed, args.first_seed + args.rollouts)
+        datasets.append(f"{args.env} rollouts, seeds {seeds.start}-{seeds.stop - 1}")
+        key = {"base_model": fingerprint, "env": args.env, "seeds": [seeds.start, seeds.stop], "driver": DRIVER.label}
+        policy = load_lerobot_policy(args.policy)
+        collect = lambda: rollout_targets(policy, sim_env(args.env).make, seeds)  # noqa: E731
+        rolled = cached_targets(work / "rollout_targets.safetensors", key, collect)
+        parts.append(GuessTargets(rolled.hidden, rolled.tokens, rolled.group + 1_000_000_000))  # apart from datasets
+    targets = GuessTargets.concat(parts)
     head, rows = fit_guess_head(
         vla, targets, work, kinds, args.held_out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
         widths={"mlp": args.width, "decoder": args.decoder_width}, seed=args.seed, resume=not args.no_resume,
+        first_token=args.first_token, ordinal=args.ordinal,
     )  # fmt: skip
     out = args.out or Path(args.policy)
     head.save(out)
-    report = {"policy": display_path(args.policy), "datasets": key["datasets"], "kinds": rows,
+    report = {"policy": display_path(args.policy), "datasets": datasets, "kinds": rows,
               "chosen": head.config.kind}  # fmt: skip
     atomic_write_json(work / "guess_head_kinds.json", report)
     atomic_write_text(work / "guess_head_kinds.md", kinds_table(rows))
@@ -395,8 +412,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.set_defaults(run_fn=distill_command)
     p = sub.add_parser("train-guess", help=train_guess_command.__doc__)
     p.add_argument("--policy", type=Path, default=SHIPPED_CHECKPOINT, help="trained policy (either folder kind)")
-    p.add_argument("--dataset", type=dataset_root, action="append", required=True,
+    p.add_argument("--dataset", type=dataset_root, action="append", default=None,
                    help="observations to decode greedily for labels (repeatable)")  # fmt: skip
+    p.add_argument("--rollouts", type=int, default=0,
+                   help="also learn from N closed-loop episodes of the policy in --env (every chunk)")  # fmt: skip
+    p.add_argument("--env", default="so101", choices=sorted(ENVS), help="the env of --rollouts")
+    p.add_argument("--first-seed", type=int, default=8000, help="first seed of --rollouts (keep apart from eval's)")
     p.add_argument("--out", type=Path, default=None, help="where the head goes (default: beside the policy)")
     p.add_argument("--work-dir", type=Path, default=None,
                    help="targets cache and resumable checkpoints (default: outputs/train_guess/<policy>)")  # fmt: skip
@@ -407,6 +428,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--width", type=positive_int, default=512, help="hidden width of the mlp head")
     p.add_argument("--decoder-width", type=positive_int, default=128, help="width of the decoder head")
     p.add_argument("--every", type=positive_int, default=1, help="use every k-th frame of each episode")
+    p.add_argument("--first-token", action="store_true",
+                   help="the head also reads the chunk's first token, which the prefill gives exactly")  # fmt: skip
+    p.add_argument("--ordinal", type=float, default=0.0,
+                   help="neighbour-bin loss: spread labels over nearby bins, this std in bins (0: off)")  # fmt: skip
     p.add_argument("--held-out", type=float, default=0.15, help="fraction of episodes held out to compare kinds")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-resume", action="store_true", help="start over instead of resuming the work dir")

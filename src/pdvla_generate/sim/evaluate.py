@@ -54,6 +54,7 @@ class Setting:
     compiled: bool = False  # static cache + compiled forward (Jacobi's fixed-shape path; AR: transformers')
     bin_tolerance: int = 0  # approximate Jacobi: accept guessed action tokens within this many bins
     early_exit: int | None = None  # approximate Jacobi: end a block when a pass changes fewer tokens
+    guess_head: str | None = None  # a folder with another guess head for init="head" (None: the policy's own)
 
     @property
     def approximate(self) -> bool:
@@ -67,6 +68,8 @@ class Setting:
                                      ("refine", self.refine, REFINERS)):  # fmt: skip
             if value not in allowed:
                 raise ValueError(f"setting {name} must be one of {allowed}, got {value!r}")
+        if self.guess_head is not None and not self.init.startswith("head"):
+            raise ValueError(f"setting guess_head is read by init head or head_warm_start, not {self.init!r}")
         for name in ("horizon", "chunk_size"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
@@ -82,7 +85,8 @@ class Setting:
         refine = "" if self.refine == "none" else f"+{self.refine}"
         rule = f" k{self.bin_tolerance}" if self.bin_tolerance else ""
         rule += "" if self.early_exit is None else f" exit<{self.early_exit}"
-        return f"Jacobi h{self.horizon or 'l'} {self.init}{refine}{rule}{chunk}"
+        head = "" if self.guess_head is None else f" [{Path(self.guess_head).name}]"
+        return f"Jacobi h{self.horizon or 'l'} {self.init}{head}{refine}{rule}{chunk}"
 
 
 def default_settings(action_dim: int, n_tokens: int, chunk_size: int) -> list[Setting]:
@@ -117,6 +121,7 @@ def configure(policy: Any, setting: Setting) -> Setting:
     cfg.temporal_ensemble_coeff = setting.temporal_ensemble
     cfg.compile = setting.compiled
     cfg.bin_tolerance, cfg.early_exit = setting.bin_tolerance, setting.early_exit
+    use_head(policy, setting.guess_head)
     policy.reset()
     policy.forget()
     horizon = (setting.horizon or n_tokens) if jacobi else None
@@ -124,8 +129,18 @@ def configure(policy: Any, setting: Setting) -> Setting:
     refine = setting.refine if jacobi else "none"
     return Setting(
         setting.decoding, horizon, init, cfg.n_action_steps, refine, setting.temporal_ensemble, setting.compiled,
-        setting.bin_tolerance, setting.early_exit,
+        setting.bin_tolerance, setting.early_exit, setting.guess_head,
     )  # fmt: skip
+
+
+def use_head(policy: Any, folder: str | None) -> None:
+    """Attach the guess head saved in ``folder``, or give the policy back the head it was loaded with."""
+    from ..guess_head import GuessHead
+
+    vla = policy.vla
+    if not hasattr(vla, "own_guess_head"):
+        vla.own_guess_head = vla.guess_head
+    vla.attach_guess_head(vla.own_guess_head if folder is None else GuessHead.load(folder))
 
 
 def policy_batch(obs: dict[str, Any], task: str) -> dict[str, Any]:
@@ -190,6 +205,7 @@ def summarize(
         "compiled": setting.compiled,
         "bin_tolerance": setting.bin_tolerance,
         "early_exit": setting.early_exit,
+        "guess_head": setting.guess_head,
         "approximate": setting.approximate,
         "chunk_size": setting.chunk_size,
         "episodes": len(results),

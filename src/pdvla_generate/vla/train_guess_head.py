@@ -64,6 +64,11 @@ class GuessTargets:
         mask = torch.isin(self.group, held)
         return self._rows(~mask), self._rows(mask)
 
+    @classmethod
+    def concat(cls, parts: Sequence[GuessTargets]) -> GuessTargets:
+        """One set from several (their groups must already be apart)."""
+        return cls(*(torch.cat([getattr(p, name) for p in parts]) for name in ("hidden", "tokens", "group")))
+
     def _rows(self, mask: torch.Tensor) -> GuessTargets:
         return GuessTargets(self.hidden[mask], self.tokens[mask], self.group[mask])
 
@@ -124,10 +129,29 @@ def _classes(head: GuessHead, tokens: torch.LongTensor) -> torch.LongTensor:
     return lookup[tokens]
 
 
+def ordinal_targets(labels: torch.LongTensor, bins: int, classes: int, sigma: float) -> torch.Tensor:
+    """Soft labels ``[..., classes]`` for an ordinal (neighbour-bin) loss: an action bin's mass spreads over
+    the bins near it as a Gaussian of ``sigma`` bins (its own bin keeps the most); other classes (the end
+    token, past the ``bins`` action bins) stay one-hot. A wrong guess then tends to land near the right bin,
+    which relaxed acceptance can keep; ``sigma = 0`` is plain cross-entropy."""
+    onehot = F.one_hot(labels, classes).float()
+    if sigma <= 0:
+        return onehot
+    grid = torch.arange(bins, dtype=torch.float32)
+    spread = torch.exp(-((grid - labels[..., None].float()) ** 2) / (2 * sigma**2))
+    spread = F.pad(spread / spread.sum(-1, keepdim=True), (0, classes - bins))
+    return torch.where((labels < bins)[..., None], spread, onehot)
+
+
+def _first(head: GuessHead, targets: GuessTargets) -> torch.LongTensor | None:
+    """The first generated tokens, for a head that reads them (the prefill gives that token exactly)."""
+    return targets.tokens[:, 0] if head.config.first_token else None
+
+
 @torch.no_grad()
 def evaluate_head(head: GuessHead, targets: GuessTargets) -> dict[str, float]:
     """Token accuracy, wrong tokens per chunk and the right prefix's mean length on ``targets``."""
-    guesses = head.predict(targets.hidden).cpu()
+    guesses = head.predict(targets.hidden, _first(head, targets)).cpu()
     right = guesses == targets.tokens
     prefix = right.long().cumprod(dim=1).sum(dim=1).float()
     return {
@@ -166,6 +190,8 @@ def train_guess_head(
     batch_size: int = 256,
     weight_decay: float = 0.01,
     dropout: float = 0.1,
+    first_token: bool = False,
+    ordinal: float = 0.0,
     held_out: GuessTargets | None = None,
     seed: int = 0,
     resume: bool = True,
@@ -176,6 +202,8 @@ def train_guess_head(
 ) -> HeadResult:
     """Fit a head (``kind``: linear / mlp / decoder) to ``targets``; checkpoints in ``out_dir/checkpoints``.
 
+    ``first_token``: the head also reads the chunk's first token; ``ordinal``: the neighbour-bin loss's
+    spread in bins (:func:`ordinal_targets`, 0 for plain cross-entropy).
     With ``resume=True`` the newest checkpoint of the same head configuration is continued; a
     checkpoint of another configuration raises instead of being mixed in. ``callback(step, loss)``
     runs after each step (and after its checkpoint).
@@ -188,8 +216,9 @@ def train_guess_head(
     config = GuessHeadConfig(
         hidden_size=int(targets.hidden.shape[1]), length=int(targets.tokens.shape[1]),
         token_ids=head_token_ids(policy), kind=kind, width=width, layers=layers, dropout=dropout,
-        base_model=model_fingerprint(policy.model),
+        first_token=first_token, base_model=model_fingerprint(policy.model),
     )  # fmt: skip
+    config.training = {"ordinal": ordinal}  # the loss, so that a resumed run cannot switch it
     set_seed(seed)
     head = GuessHead(config).train()
     labels = _classes(head, targets.tokens)
@@ -202,9 +231,10 @@ def train_guess_head(
     accelerator.register_for_checkpointing(scheduler, state)
     checkpoint = latest_checkpoint(out_dir) if resume else None
     if checkpoint is not None:
-        if _config_dict(GuessHead.load(checkpoint).config) != _config_dict(config):
+        saved = GuessHead.load(checkpoint).config
+        if _config_dict(saved) != _config_dict(config) or saved.training.get("ordinal", 0.0) != ordinal:
             raise ValueError(
-                f"{checkpoint} holds a head of another configuration or base model; pass a new --work-dir "
+                f"{checkpoint} holds a head of another configuration, loss or base model; pass a new --work-dir "
                 "or resume=False"
             )
         accelerator.load_state(str(checkpoint))
@@ -214,13 +244,18 @@ def train_guess_head(
     sampler = StepSampler(
         len(labels), batch_size, seed, start_step, steps, accelerator.process_index, accelerator.num_processes
     )
-    loader = ((targets.hidden[rows], labels[rows]) for rows in sampler)
+    bins, classes = len(policy.action_tokenizer.action_token_ids), len(config.token_ids)
+    soft = ordinal_targets(labels, bins, classes, ordinal) if ordinal > 0 else None
+    firsts = targets.tokens[:, 0]
+    loader = ((rows, targets.hidden[rows], labels[rows]) for rows in sampler)
     unwrapped = accelerator.unwrap_model(head)
     bar = tqdm(total=steps, initial=start_step, desc="train guess head", disable=not progress)
     every = save_every or steps
-    for hidden, label in loader:
-        logits = head(hidden.to(accelerator.device))
-        loss = F.cross_entropy(logits.flatten(0, 1), label.to(accelerator.device).flatten())
+    for rows, hidden, label in loader:
+        first = firsts[rows].to(accelerator.device) if first_token else None
+        logits = head(hidden.to(accelerator.device), first)
+        target = label.flatten() if soft is None else soft[rows].flatten(0, 1)  # class ids, or soft labels
+        loss = F.cross_entropy(logits.flatten(0, 1), target.to(accelerator.device))
         accelerator.backward(loss)
         optimizer.step()
         scheduler.step()
@@ -240,25 +275,18 @@ def train_guess_head(
     elapsed = time.perf_counter() - started
     unwrapped.config.training = {
         "steps": state.step, "batch_size": batch_size, "lr": lr, "seed": seed, "chunks": len(targets),
-        "train": train_metrics, "held_out": held, "seconds": round(elapsed, 1),
+        "ordinal": ordinal, "train": train_metrics, "held_out": held, "seconds": round(elapsed, 1),
         "parameters": sum(p.numel() for p in unwrapped.parameters()),
     }  # fmt: skip
     return HeadResult(unwrapped, state.losses, train_metrics, held, start_step, state.step, elapsed)
 
 
-def cached_targets(
-    policy: VLAPolicy,
-    samples: Sequence[VLASample],
-    groups: Sequence[int],
-    path: Path,
-    key: dict[str, Any],
-    progress: bool = True,
-) -> GuessTargets:
-    """``collect_targets``, kept in ``path`` (with ``key``, e.g. the base model and the datasets) for a resumed run."""
+def cached_targets(path: Path, key: dict[str, Any], collect: Callable[[], GuessTargets]) -> GuessTargets:
+    """``collect()``'s targets, kept in ``path`` (with ``key``, e.g. the base model and the data) for a resumed run."""
     key_path = path.with_suffix(".json")
     if path.exists() and key_path.exists() and json.loads(key_path.read_text(encoding="utf-8")) == key:
         return GuessTargets.load(path)
-    targets = collect_targets(policy, samples, groups, progress=progress)
+    targets = collect()
     path.parent.mkdir(parents=True, exist_ok=True)
     targets.save(path)
     atomic_write_json(key_path, key)
